@@ -1,0 +1,29 @@
+"""nox sessions: ``nox -s test`` (pytest) and ``nox -s lint`` (ruff).
+
+PyTorch is installed first, pinned, so pip never pulls a multi-GB CUDA build for the range in
+pyproject.toml. Override for a GPU machine, e.g. ``ULOC_TORCH_SPEC="torch==2.13.0 --index-url
+https://download.pytorch.org/whl/cu126" nox -s test``.
+"""
+
+import os
+import shlex
+
+import nox
+
+nox.options.sessions = ["test"]
+nox.options.reuse_existing_virtualenvs = False
+
+TORCH_SPEC = os.environ.get("ULOC_TORCH_SPEC", "torch==2.13.0")
+
+
+@nox.session
+def test(session: nox.Session) -> None:
+    session.install(*shlex.split(TORCH_SPEC))
+    session.install("-e", ".[dev]")
+    session.run("python", "-m", "pytest", *(session.posargs or ["-q"]))
+
+
+@nox.session
+def lint(session: nox.Session) -> None:
+    session.install("ruff")
+    session.run("ruff", "check", "src", "tests", "benchmarks", "noxfile.py")

@@ -1,0 +1,5 @@
+"""Lightning callbacks of the project."""
+
+from uloc.callbacks.timing import EpochTimer
+
+__all__ = ["EpochTimer"]

@@ -1,0 +1,122 @@
+"""``python -m uloc <verb> [group=option ...] [key=value ...]``: a thin layer over Hydra.
+
+Each verb is a plain task function composed with its packaged config (``configs/<verb>.yaml``).
+User errors (:class:`uloc.errors.ULocError`) print one line and exit 1; ``ULOC_DEBUG=1`` shows
+the traceback instead.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from importlib import resources
+
+import hydra
+from hydra.errors import HydraException
+from omegaconf import DictConfig
+from omegaconf.errors import OmegaConfBaseException
+
+from uloc.errors import ULocError
+
+VERBS = {
+    "fit": ("uloc.tasks.fit", "fit", "train a model, then test its best checkpoint"),
+    "test": ("uloc.tasks.test", "test", "score a checkpoint: test ckpt_path=<file.ckpt>"),
+}
+GROUPS = ("data", "model", "trainer", "callbacks", "logger", "experiment", "paths")
+
+
+def config_dir():
+    return resources.files("uloc") / "configs"
+
+
+def group_options(group: str) -> list[str]:
+    folder = config_dir() / group
+    if not folder.is_dir():
+        return []
+    return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".yaml"))
+
+
+def usage() -> str:
+    lines = [
+        "usage: python -m uloc <verb> [group=option ...] [key=value ...] [-m for a multirun sweep]",
+        "",
+        "verbs:",
+    ]
+    lines += [f"  {verb:<10} {doc}" for verb, (_, _, doc) in VERBS.items()]
+    lines += ["", "config groups (group=option):"]
+    for group in GROUPS:
+        lines.append(f"  {group:<11} {', '.join(group_options(group))}")
+    lines += [
+        "",
+        "examples:",
+        "  python -m uloc fit model=bilstm data=mcd",
+        "  python -m uloc fit model=gru data=sim trainer.max_epochs=3",
+        "  python -m uloc fit -m model=gru,lstm seed=0,1,2",
+        "  python -m uloc test ckpt_path=outputs/fit/<run>/checkpoints/last.ckpt",
+        "  python -m uloc fit --cfg job        # print the composed config",
+        "",
+        "data root: ULOC_DATA_DIR (default ./data) or data.root=<folder>;",
+        "MLflow store: MLFLOW_TRACKING_URI (default sqlite:///mlflow.db in the working directory).",
+        "Hydra's own help: python -m uloc fit --help",
+    ]
+    return "\n".join(lines)
+
+
+def fail(message: str, code: int = 1):
+    print(f"uloc: error: {message}", file=sys.stderr, flush=True)
+    sys.exit(code)
+
+
+def check_group_choices(args: list[str]) -> None:
+    """Reject ``group=unknown`` in one line, before Hydra prints its multi-line report."""
+    if any(a.startswith(("hydra.searchpath", "+hydra.searchpath")) for a in args):
+        return  # options may come from a user's config package
+    for arg in args:
+        key, sep, value = arg.partition("=")
+        key = key.lstrip("+~")
+        if not sep or key not in GROUPS or key == "paths":
+            continue
+        options = group_options(key)
+        for choice in value.split(","):
+            if choice and choice != "null" and choice not in options:
+                fail(f"{key}={choice}: unknown {key} option (choose from: {', '.join(options)})", 2)
+
+
+def _run_task(module: str, func: str, cfg: DictConfig):
+    import importlib
+
+    task = getattr(importlib.import_module(module), func)
+    try:
+        metrics, _ = task(cfg)
+        return metrics.get("test/rmse")
+    except ULocError as exc:
+        if os.environ.get("ULOC_DEBUG"):
+            raise
+        fail(str(exc))
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(usage())
+        return
+    verb, rest = argv[0], argv[1:]
+    if verb not in VERBS:
+        fail(f"unknown verb {verb!r} (choose from: {', '.join(VERBS)}); see python -m uloc --help", 2)
+    check_group_choices(rest)
+    module, func, _ = VERBS[verb]
+    sys.argv = [f"uloc {verb}", *rest]
+
+    @hydra.main(version_base="1.3", config_path="configs", config_name=verb)
+    def _entry(cfg: DictConfig):
+        return _run_task(module, func, cfg)
+
+    # let Hydra's composition errors reach us instead of its multi-line report
+    os.environ.setdefault("HYDRA_FULL_ERROR", "1")
+    try:
+        _entry()
+    except (HydraException, OmegaConfBaseException) as exc:
+        if os.environ.get("ULOC_DEBUG"):
+            raise
+        text = " ".join(str(exc).split())  # one line
+        fail(f"bad config or override: {text[:400]}", 2)

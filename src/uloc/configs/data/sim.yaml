@@ -1,0 +1,19 @@
+# Simulated site in the MCD layout, generated into the run directory: no download needed.
+_target_: uloc.data.sim.SimDataModule
+name: sim
+root: ${paths.output_dir}/sim_data
+n_train: 4
+n_test: 2
+train_rows: 1200
+test_rows: 600
+sim_seed: 0
+sim: {}                   # SimConfig fields, e.g. {noise_std: 0.2, max_range: 50}
+label_source: slamprior
+tags: both
+features: ranges
+seq_len: 20
+min_anchors: 1
+batch_size: 64
+eval_batch_size: 512
+num_workers: 0
+val_fraction: 0.1

@@ -1,0 +1,11 @@
+# RNN-family baseline: cell lstm, bidirectional true (see uloc.models.rnn)
+_target_: uloc.models.module.UWBLocalizer
+name: bilstm
+net:
+  _target_: uloc.models.rnn.RNNLocalizer
+  cell: lstm
+  bidirectional: true
+  embed_dim: 128
+  hidden: [256, 128, 64]
+lr: 1.0e-3
+weight_decay: 0.0

@@ -1,0 +1,11 @@
+# RNN-family baseline: cell lstm, bidirectional false (see uloc.models.rnn)
+_target_: uloc.models.module.UWBLocalizer
+name: lstm
+net:
+  _target_: uloc.models.rnn.RNNLocalizer
+  cell: lstm
+  bidirectional: false
+  embed_dim: 128
+  hidden: [256, 128, 64]
+lr: 1.0e-3
+weight_decay: 0.0

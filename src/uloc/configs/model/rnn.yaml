@@ -1,0 +1,11 @@
+# RNN-family baseline: cell rnn, bidirectional false (see uloc.models.rnn)
+_target_: uloc.models.module.UWBLocalizer
+name: rnn
+net:
+  _target_: uloc.models.rnn.RNNLocalizer
+  cell: rnn
+  bidirectional: false
+  embed_dim: 128
+  hidden: [256, 128, 64]
+lr: 1.0e-3
+weight_decay: 0.0

@@ -1,0 +1,87 @@
+"""The MCD NTU campus data (packed CSVs, two label sources)."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+from uloc.data.base import UWBDataModule, resolve_root
+from uloc.data.readers import Sequence, read_mcd_csv
+from uloc.errors import ULocError
+
+log = logging.getLogger(__name__)
+
+LABEL_SOURCES = ("slamprior", "gndtruth")
+TAG_CHOICES = {"both": (0, 1), "tag0": (0,), "tag1": (1,)}
+ON_MISSING = ("skip", "error")
+
+
+def parse_tags(tags: str) -> tuple[int, ...]:
+    if tags not in TAG_CHOICES:
+        raise ULocError(f"data.tags must be one of {'|'.join(TAG_CHOICES)}, got {tags!r}")
+    return TAG_CHOICES[tags]
+
+
+class MCDDataModule(UWBDataModule):
+    """MCD sequences from ``<root>/<subdir>/<label_source>/<name>_packed.csv``.
+
+    ``train``/``val``/``test`` name sequences. ``on_missing=skip`` drops named sequences whose
+    file is absent (one log line lists them; the default split is the paper's, and our copy
+    lacks some of it); ``on_missing=error`` makes an absent sequence an error. With
+    ``val_fraction > 0`` the last fraction of every training sequence is held out for
+    validation (no window crosses the cut), in addition to any sequences listed in ``val``.
+    """
+
+    unit = "m"
+    pos_dim = 3
+
+    def __init__(
+        self,
+        root: str | None,
+        train: list[str],
+        test: list[str],
+        val: list[str] | None = None,
+        label_source: str = "slamprior",
+        tags: str = "both",
+        on_missing: str = "skip",
+        subdir: str = "mcd",
+        **kwargs,
+    ):
+        if label_source not in LABEL_SOURCES:
+            raise ULocError(f"data.label_source must be one of {'|'.join(LABEL_SOURCES)}, got {label_source!r}")
+        if on_missing not in ON_MISSING:
+            raise ULocError(f"data.on_missing must be one of {'|'.join(ON_MISSING)}, got {on_missing!r}")
+        super().__init__(tag_index=parse_tags(tags), **kwargs)
+        self.root = root
+        self.subdir = subdir
+        self.label_source = label_source
+        self.tags = tags
+        self.on_missing = on_missing
+        self.names = {"train": list(train or []), "val": list(val or []), "test": list(test or [])}
+        overlap = set(self.names["test"]) & (set(self.names["train"]) | set(self.names["val"]))
+        if overlap:
+            raise ULocError(f"data.test shares sequences with train/val: {sorted(overlap)}")
+
+    def label_dir(self) -> Path:
+        root = resolve_root(self.root, f"the MCD CSVs in {self.subdir}/{self.label_source}/")
+        folder = root / self.subdir / self.label_source
+        if not folder.is_dir() or not any(folder.glob("*_packed.csv")):
+            raise ULocError(
+                f"no MCD data in {folder} (expected {self.subdir}/{self.label_source}/<sequence>_packed.csv "
+                "under the data root): set ULOC_DATA_DIR=<folder> or pass data.root=<folder>"
+            )
+        return folder
+
+    def load_sequences(self, role: str) -> list[Sequence]:
+        names = self.names[role]
+        if not names:
+            return []
+        folder = self.label_dir()
+        present = [n for n in names if (folder / f"{n}_packed.csv").is_file()]
+        missing = [n for n in names if n not in present]
+        if missing:
+            if self.on_missing == "error":
+                raise ULocError(f"data.{role}: sequence(s) {', '.join(missing)} not found in {folder}")
+            log.info("data.%s: %d of %d sequences absent from %s, skipped: %s",
+                     role, len(missing), len(names), folder, ", ".join(missing))
+        return [read_mcd_csv(folder / f"{n}_packed.csv", name=n) for n in present]

@@ -1,0 +1,1 @@
+"""Networks (RNN family, Mamba) and the UWBLocalizer LightningModule."""

@@ -1,0 +1,244 @@
+"""Building blocks shared by the tasks: data, model, loggers, trainer, outputs."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import warnings
+from pathlib import Path
+
+import hydra
+import lightning as L
+import numpy as np
+import pandas as pd
+import torch
+from lightning.pytorch.loggers import MLFlowLogger
+from omegaconf import DictConfig, OmegaConf
+
+from uloc.data.base import UWBDataModule
+from uloc.errors import ULocError
+from uloc.models.module import UWBLocalizer, count_parameters
+from uloc.utils import check_option_types
+
+log = logging.getLogger("uloc")
+
+
+def quiet_known_warnings() -> None:
+    """Silence specific, understood warnings (never a blanket filter)."""
+    # our windows live in memory and are gathered a batch at a time: workers would only add cost
+    warnings.filterwarnings("ignore", message=r".*does not have many workers.*")
+    warnings.filterwarnings("ignore", message=r".*Checkpoint directory .* exists and is not empty.*")
+    # Lightning >= 2.5 on torch >= 2.10 warns about its own use of torch's pytree API
+    warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\)` is deprecated.*")
+    # MLflow's SQLite store logs schema migrations at INFO on first use
+    logging.getLogger("alembic").setLevel(logging.WARNING)
+    root = logging.getLogger()
+    if root.handlers:  # Hydra's console + file handlers: route Lightning's records through them
+        for name in ("lightning", "lightning.pytorch", "lightning.fabric"):
+            lg = logging.getLogger(name)
+            lg.handlers.clear()
+            lg.propagate = True
+        for handler in root.handlers:
+            if not any(isinstance(f, _DropTips) for f in handler.filters):
+                handler.addFilter(_DropTips())
+
+
+class _DropTips(logging.Filter):
+    """Drop Lightning's advertising tips (e.g. for litlogger); keep every other record."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "Tip:" not in str(record.msg)
+
+
+def output_dir(cfg: DictConfig) -> Path:
+    out = Path(str(cfg.paths.output_dir))
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def plain(cfg, resolve: bool = True):
+    return OmegaConf.to_container(cfg, resolve=resolve, throw_on_missing=False)
+
+
+def check_types(node: DictConfig, prefix: str) -> None:
+    """Type-check a ``_target_`` config against its constructor's annotations."""
+    target = node.get("_target_")
+    if not target:
+        return
+    try:
+        cls = hydra.utils.get_class(str(target))
+    except Exception as exc:
+        raise ULocError(f"{prefix}._target_ {target!r} cannot be imported: {exc}") from None
+    options = plain(node)
+    check_option_types(cls, options, prefix)
+    # data modules pass shared options to UWBDataModule through **kwargs
+    for base in cls.__mro__[1:]:
+        if base.__module__.startswith("uloc."):
+            check_option_types(base, options, prefix)
+
+
+def build_datamodule(data_cfg: DictConfig) -> UWBDataModule:
+    check_types(data_cfg, "data")
+    try:
+        dm = hydra.utils.instantiate(data_cfg, _convert_="all")
+    except hydra.errors.InstantiationException as exc:
+        cause = exc.__cause__
+        if isinstance(cause, ULocError):
+            raise cause from None
+        raise ULocError(f"data ({data_cfg.get('_target_')}): {str(cause or exc).splitlines()[0]}") from None
+    if not isinstance(dm, UWBDataModule):
+        raise ULocError(f"data._target_ {data_cfg.get('_target_')} is not a uloc data module")
+    return dm
+
+
+def build_module(model_cfg: DictConfig, dm: UWBDataModule) -> UWBLocalizer:
+    kwargs = plain(model_cfg)
+    target = kwargs.pop("_target_", "uloc.models.module.UWBLocalizer")
+    cls = hydra.utils.get_class(target)
+    if not (isinstance(cls, type) and issubclass(cls, UWBLocalizer)):
+        raise ULocError(f"model._target_ {target} is not a UWBLocalizer")
+    check_option_types(cls, kwargs, "model")
+    try:
+        model = cls(input_dim=dm.input_dim, output_dim=dm.output_dim, num_tags=dm.num_tags,
+                    pos_dim=dm.pos_dim, unit=dm.unit, **kwargs)
+    except (TypeError, ValueError) as exc:
+        raise ULocError(f"model ({kwargs.get('name', target)}): {exc}") from None
+    model.set_scaler(dm.scaler_state())
+    return model
+
+
+def run_tags(cfg: DictConfig, dm: UWBDataModule, model_name: str) -> dict[str, str]:
+    return {
+        "model": model_name,
+        "data": dm.name,
+        "label_source": str(getattr(dm, "label_source", "none")),
+        "tags": str(getattr(dm, "tags", "tag0")),
+        "seed": str(cfg.seed),
+        "task": str(cfg.task_name),
+    }
+
+
+def build_loggers(cfg: DictConfig, tags: dict[str, str]) -> list:
+    loggers = []
+    for name, lcfg in (cfg.get("logger") or {}).items():
+        if lcfg is None or "_target_" not in lcfg:
+            continue
+        kwargs = {}
+        if "MLFlowLogger" in str(lcfg._target_):
+            kwargs["tags"] = tags
+            uri = str(lcfg.get("tracking_uri") or "")
+            if lcfg.get("artifact_location") is None and uri == "sqlite:///mlflow.db":
+                kwargs["artifact_location"] = Path("mlartifacts").resolve().as_uri()
+        try:
+            loggers.append(hydra.utils.instantiate(lcfg, **kwargs))
+        except hydra.errors.InstantiationException as exc:
+            raise ULocError(f"logger.{name}: {str(exc.__cause__ or exc).splitlines()[0]}") from None
+    return loggers
+
+
+def build_callbacks(cfg: DictConfig, monitor: str) -> list:
+    callbacks = []
+    for name, ccfg in (cfg.get("callbacks") or {}).items():
+        if ccfg is None or "_target_" not in ccfg:
+            continue
+        if "ProgressBar" in str(ccfg._target_) and not cfg.trainer.get("enable_progress_bar", True):
+            continue  # trainer.enable_progress_bar=false turns the bar off, whatever its callback
+        kwargs = {}
+        if ccfg.get("monitor") == "auto":
+            kwargs["monitor"] = monitor
+        callbacks.append(hydra.utils.instantiate(ccfg, **kwargs))
+    return callbacks
+
+
+def build_trainer(cfg: DictConfig, callbacks, loggers) -> L.Trainer:
+    check_types(cfg.trainer, "trainer")
+    try:
+        return hydra.utils.instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False)
+    except hydra.errors.InstantiationException as exc:
+        raise ULocError(f"trainer: {str(exc.__cause__ or exc).splitlines()[0]}") from None
+
+
+def mlflow_logger(loggers) -> MLFlowLogger | None:
+    return next((lg for lg in loggers if isinstance(lg, MLFlowLogger)), None)
+
+
+def flatten(d: dict, prefix: str = "") -> dict[str, str]:
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict) and v:
+            out.update(flatten(v, key + "/"))
+        else:
+            out[key] = str(v)
+    return out
+
+
+def log_params(loggers, cfg: DictConfig) -> None:
+    params = {k: v for k, v in flatten(plain(cfg)).items() if not k.startswith("hydra")}
+    for lg in loggers:
+        lg.log_hyperparams(params)
+
+
+def describe_model(model: UWBLocalizer, name: str) -> None:
+    log.info("model %s: %s parameters", name, count_parameters(model.net))
+    print(f"[uloc] model {name}: {model.num_parameters:,} parameters ({count_parameters(model.net)})", flush=True)
+
+
+def write_predictions(path: Path, model: UWBLocalizer, dm: UWBDataModule) -> Path | None:
+    """predictions.csv: one row per test window (its last step): sequence, t, predicted and
+    labelled tag positions, unit metres."""
+    pred = model.test_predictions
+    if not pred:
+        return None
+    split = dm.splits["test"]
+    names = np.asarray(split.names, dtype=object)
+    axes = "xyz"[: dm.pos_dim]
+    frame = {"sequence": names[pred["seq"]], "t": split.t[pred["end"]]}
+    for which, values in (("pred", pred["pred"]), ("label", pred["target"])):
+        values = values.reshape(len(values), dm.num_tags, dm.pos_dim)
+        for k, tag in enumerate(dm.tag_index):
+            for j, ax in enumerate(axes):
+                frame[f"{which}_pt{tag}{ax}"] = values[:, k, j]
+    pd.DataFrame(frame).to_csv(path, index=False, float_format="%.6f")
+    return path
+
+
+def format_table(results: dict[str, float], counts: dict[str, int], unit: str) -> str:
+    rows = [(k.rsplit("/", 1)[-1], v) for k, v in results.items() if k.count("/") >= 2]
+    overall = next(v for k, v in results.items() if k.count("/") == 1)
+    width = max([len("overall")] + [len(n) for n, _ in rows])
+    lines = [f"{'sequence':<{width}}  {'windows':>8}  {'RMSE [' + unit + ']':>10}", "-" * (width + 22)]
+    for name, value in rows:
+        lines.append(f"{name:<{width}}  {counts.get(name, 0):>8}  {value:>10.3f}")
+    lines.append("-" * (width + 22))
+    lines.append(f"{'overall':<{width}}  {sum(counts.values()):>8}  {overall:>10.3f}")
+    return "\n".join(lines)
+
+
+def finish_test(cfg, model: UWBLocalizer, dm: UWBDataModule, loggers, extra: dict | None = None) -> dict:
+    """Print the table, write metrics.json and predictions.csv, log them to MLflow."""
+    out = output_dir(cfg)
+    metrics = dict(model.test_results)
+    metrics.update(extra or {})
+    metrics_path = out / "metrics.json"
+    metrics_path.write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
+    pred_path = write_predictions(out / "predictions.csv", model, dm)
+    print(f"\n[uloc] test RMSE ({dm.name}, last step of each window, "
+          f"{'midpoint of the tags' if dm.num_tags > 1 else 'one tag'}, unit {dm.unit}):")
+    print(format_table(model.test_results, model.test_counts, dm.unit))
+    print(f"[uloc] metrics: {metrics_path}", flush=True)
+    mlf = mlflow_logger(loggers)
+    if mlf is not None:
+        for path in (metrics_path, pred_path):
+            if path is not None:
+                mlf.experiment.log_artifact(mlf.run_id, str(path))
+        print(f"[uloc] MLflow run {mlf.run_id} in {mlf._tracking_uri} (experiment {mlf._experiment_name})")
+    return metrics
+
+
+def set_threads() -> None:
+    """Respect an explicit thread budget (e.g. parallel sweeps): ULOC_NUM_THREADS."""
+    n = os.environ.get("ULOC_NUM_THREADS")
+    if n:
+        torch.set_num_threads(int(n))

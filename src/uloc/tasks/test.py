@@ -1,0 +1,51 @@
+"""``test``: score a saved checkpoint on test sequences."""
+
+from __future__ import annotations
+
+import lightning as L
+from omegaconf import DictConfig, OmegaConf
+
+from uloc.checkpoint import load_checkpoint
+from uloc.errors import ULocError
+from uloc.models.module import UWBLocalizer
+from uloc.tasks import common
+
+
+def data_config(cfg: DictConfig, ckpt: dict) -> DictConfig:
+    """The data config: ``cfg.data`` when given, else the one stored in the checkpoint,
+    re-resolved against this run's ``paths`` (so ULOC_DATA_DIR applies)."""
+    if cfg.get("data") is not None:
+        return cfg.data
+    stored = ckpt.get("uloc_config") or {}
+    if "data" not in stored:
+        raise ULocError(f"ckpt_path {cfg.ckpt_path}: no data config stored, pass data=<name>")
+    merged = OmegaConf.create({"paths": common.plain(cfg.paths), "data": stored["data"]})
+    return merged.data
+
+
+def test(cfg: DictConfig) -> tuple[dict[str, float], dict]:
+    common.quiet_known_warnings()
+    common.set_threads()
+    L.seed_everything(int(cfg.seed), workers=True, verbose=False)
+    ckpt = load_checkpoint(cfg.ckpt_path)
+    try:
+        model = UWBLocalizer(**ckpt["hyper_parameters"])
+        model.load_state_dict(ckpt["state_dict"])
+    except (TypeError, ValueError, RuntimeError) as exc:
+        raise ULocError(f"ckpt_path {cfg.ckpt_path}: cannot rebuild the model ({str(exc).splitlines()[0]})") from None
+    dm = common.build_datamodule(data_config(cfg, ckpt))
+    dm.set_scaler(model.scaler_state())
+    dm.setup("test")
+    if dm.input_dim != model.hparams.input_dim or dm.output_dim != model.hparams.output_dim:
+        raise ULocError(
+            f"ckpt_path {cfg.ckpt_path}: model expects {model.hparams.input_dim} inputs/{model.hparams.output_dim} "
+            f"outputs, data {dm.name} gives {dm.input_dim}/{dm.output_dim} (check data.tags / data.features)"
+        )
+    name = str(model.hparams.get("name") or type(model.net).__name__)
+    common.describe_model(model, name)
+    loggers = common.build_loggers(cfg, common.run_tags(cfg, dm, name))
+    common.log_params(loggers, cfg)
+    trainer = common.build_trainer(cfg, [], loggers)
+    trainer.test(model, datamodule=dm, verbose=False)
+    metrics = common.finish_test(cfg, model, dm, loggers)
+    return metrics, {"datamodule": dm, "model": model, "trainer": trainer, "loggers": loggers}

@@ -1,0 +1,106 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from uloc.data.mcd import MCDDataModule
+from uloc.data.readers import read_mcd_csv
+from uloc.data.sim import write_sim_dataset
+from uloc.errors import ULocError
+
+
+@pytest.fixture
+def root(tmp_path):
+    return write_sim_dataset(tmp_path, {"tr0": 400, "tr1": 300, "te0": 200}, seed=5)
+
+
+def make(root, **kw):
+    kw.setdefault("train", ["tr0", "tr1"])
+    kw.setdefault("test", ["te0"])
+    return MCDDataModule(root=str(root), subdir="sim", **kw)
+
+
+def test_scaler_sees_training_rows_only(root):
+    dm = make(root, val_fraction=0.25)
+    dm.setup("fit")
+    tr = [read_mcd_csv(root / "sim" / "slamprior" / f"{n}_packed.csv") for n in ("tr0", "tr1")]
+    train_rows = [s.slice(0, int(round(len(s) * 0.75))) for s in tr]
+    ranges = np.concatenate([s.ranges.reshape(len(s), -1) for s in train_rows])
+    pos = np.concatenate([s.pos.reshape(len(s), -1) for s in train_rows])
+    assert np.allclose(dm.x_scaler.min, ranges.min(0)) and np.allclose(dm.x_scaler.max, ranges.max(0))
+    assert np.allclose(dm.y_scaler.min, pos.min(0)) and np.allclose(dm.y_scaler.max, pos.max(0))
+    # the test and validation rows reach outside the training range: not in the scaler
+    test = dm.splits["test"]
+    assert (test.y.max(0) > dm.y_scaler.max).any() or (test.y.min(0) < dm.y_scaler.min).any()
+
+
+def test_validation_is_held_out_tail(root):
+    dm = make(root, val_fraction=0.2)
+    dm.setup("fit")
+    train, val = dm.splits["train"], dm.splits["val"]
+    assert val.names == ["tr0:val", "tr1:val"]
+    # no training row time appears in validation
+    assert not set(train.t.tolist()) & set(val.t.tolist())
+    assert len(val.starts) > 0
+
+
+def test_one_tag_ablation_dims(root):
+    dm = make(root, tags="tag1")
+    dm.setup("fit")
+    assert (dm.input_dim, dm.output_dim) == (10, 3)
+    seq = read_mcd_csv(root / "sim" / "slamprior" / "tr0_packed.csv")
+    assert np.allclose(dm.splits["train"].x[:5], seq.ranges[:5, 1])
+    dm2 = make(root, features="ranges+power")
+    dm2.setup("fit")
+    assert dm2.input_dim == 60
+
+
+def test_label_source_switch(root):
+    a, b = make(root, label_source="slamprior"), make(root, label_source="gndtruth")
+    a.setup("fit")
+    b.setup("fit")
+    assert np.allclose(a.splits["train"].x, b.splits["train"].x)
+    assert not np.allclose(a.splits["train"].y, b.splits["train"].y)
+
+
+def test_missing_sequences(root):
+    dm = make(root, train=["tr0", "absent"], on_missing="skip")
+    dm.setup("fit")
+    assert dm.splits["train"].names == ["tr0"]
+    with pytest.raises(ULocError, match="absent"):
+        make(root, train=["tr0", "absent"], on_missing="error").setup("fit")
+    with pytest.raises(ULocError, match="no test sequences"):
+        make(root, test=["absent"]).setup("fit")
+
+
+def test_missing_root_message(tmp_path):
+    with pytest.raises(ULocError) as info:
+        make(tmp_path / "nowhere").setup("fit")
+    msg = str(info.value)
+    assert "nowhere" in msg and "ULOC_DATA_DIR" in msg and "data.root" in msg
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ULocError, match="no MCD data in"):
+        make(tmp_path / "empty").setup("fit")
+
+
+def test_test_split_needs_no_training_data(root):
+    dm = make(root)
+    dm.setup("fit")
+    state = dm.scaler_state()
+    other = make(root, train=["not_there"])
+    other.set_scaler(state)
+    other.setup("test")
+    assert np.allclose(other.x_scaler.min, dm.x_scaler.min)
+    assert len(other.splits["test"].starts) == len(dm.splits["test"].starts)
+
+
+def test_batches_are_windows(root):
+    dm = make(root, seq_len=6)
+    dm.setup("fit")
+    batch = next(iter(dm.test_dataloader()))
+    split = dm.splits["test"]
+    x = dm.x_scaler.transform(split.x)
+    start = int(split.starts[0])
+    assert batch["x"].shape[1:] == (6, 20)
+    assert np.allclose(batch["x"][0].numpy(), x[start:start + 6])
+    assert int(batch["end"][0]) == start + 5
