@@ -19,7 +19,7 @@ TORCH_SPEC = os.environ.get("ULOC_TORCH_SPEC", "torch==2.13.0")
 @nox.session
 def test(session: nox.Session) -> None:
     session.install(*shlex.split(TORCH_SPEC))
-    session.install("-e", ".[dev]")
+    session.install("-e", ".[dev,bench]")  # bench: mambapy, for the parity test
     session.run("python", "-m", "pytest", *(session.posargs or ["-q"]))
 
 

@@ -45,6 +45,7 @@ TINY_SIM = [
     "trainer.max_epochs=1",
     "trainer.enable_progress_bar=false",
     "trainer.accelerator=cpu",
+    "model.compile=false",  # compiling costs a minute; the compiled path has its own tests
 ]
 
 

@@ -67,10 +67,13 @@ def test_missing_sequences(root):
     dm = make(root, train=["tr0", "absent"], on_missing="skip")
     dm.setup("fit")
     assert dm.splits["train"].names == ["tr0"]
-    with pytest.raises(ULocError, match="absent"):
-        make(root, train=["tr0", "absent"], on_missing="error").setup("fit")
+    dm = make(root, train=["tr0", "absent"], optional=["absent"])
+    dm.setup("fit")
+    assert dm.splits["train"].names == ["tr0"]
+    with pytest.raises(ULocError, match="absent.*not found"):
+        make(root, train=["tr0", "absent"]).setup("fit")
     with pytest.raises(ULocError, match="no test sequences"):
-        make(root, test=["absent"]).setup("fit")
+        make(root, test=["absent"], optional=["absent"]).setup("fit")
 
 
 def test_missing_root_message(tmp_path):

@@ -1,5 +1,6 @@
 """Lightning callbacks of the project."""
 
+from uloc.callbacks.fault import FaultInjection
 from uloc.callbacks.timing import EpochTimer
 
-__all__ = ["EpochTimer"]
+__all__ = ["EpochTimer", "FaultInjection"]

@@ -40,6 +40,27 @@ def _identity_collate(batch):
     return batch
 
 
+class EpochShuffleSampler(torch.utils.data.Sampler):
+    """A shuffle whose order depends only on (seed, epoch), not on the global RNG's history.
+
+    Lightning calls ``set_epoch`` at each epoch start, so a run resumed from a checkpoint sees
+    the same order in each epoch as an uninterrupted run (the default RandomSampler draws from
+    the global RNG, whose state a checkpoint does not hold)."""
+
+    def __init__(self, n: int, seed: int = 0):
+        self.n, self.seed, self.epoch = int(n), int(seed), 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __iter__(self):
+        g = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
+        return iter(torch.randperm(self.n, generator=g).tolist())
+
+
 class WindowDataset(Dataset):
     """Windows over concatenated sequences, gathered a whole batch at a time.
 
@@ -132,6 +153,8 @@ class UWBDataModule(L.LightningDataModule):
         self.y_scaler: MinMaxScaler | None = None
         self.splits: dict[str, Split] = {}
         self.n_anchors: int | None = None
+        #: seeds the training shuffle (set from the run's seed by the fit task)
+        self.shuffle_seed = 0
 
     # -- to implement -------------------------------------------------------------------
     def load_sequences(self, role: str) -> list[Sequence]:
@@ -271,10 +294,11 @@ class UWBDataModule(L.LightningDataModule):
         return WindowDataset(x, y, split.starts, split.seq_ids, self.seq_len)
 
     def _loader(self, role: str, shuffle: bool, batch_size: int) -> DataLoader:
+        dataset = self.dataset(role)
         return DataLoader(
-            self.dataset(role),
+            dataset,
             batch_size=batch_size,
-            shuffle=shuffle,
+            sampler=EpochShuffleSampler(len(dataset), self.shuffle_seed) if shuffle else None,
             num_workers=self.num_workers,
             collate_fn=_identity_collate,
             persistent_workers=self.num_workers > 0,

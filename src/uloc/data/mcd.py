@@ -25,9 +25,10 @@ def parse_tags(tags: str) -> tuple[int, ...]:
 class MCDDataModule(UWBDataModule):
     """MCD sequences from ``<root>/<subdir>/<label_source>/<name>_packed.csv``.
 
-    ``train``/``val``/``test`` name sequences. ``on_missing=skip`` drops named sequences whose
-    file is absent (one log line lists them; the default split is the paper's, and our copy
-    lacks some of it); ``on_missing=error`` makes an absent sequence an error. With
+    ``train``/``val``/``test`` name sequences. A named sequence whose file is absent is an error,
+    unless it is listed in ``optional`` (the default config lists the paper's sequences that our
+    copy lacks, so the paper's split runs on what is present; one log line names the skipped
+    ones) or ``on_missing=skip`` (skip any absent sequence). With
     ``val_fraction > 0`` the last fraction of every training sequence is held out for
     validation (no window crosses the cut), in addition to any sequences listed in ``val``.
     """
@@ -43,7 +44,8 @@ class MCDDataModule(UWBDataModule):
         val: list[str] | None = None,
         label_source: str = "slamprior",
         tags: str = "both",
-        on_missing: str = "skip",
+        on_missing: str = "error",
+        optional: list[str] | None = None,
         subdir: str = "mcd",
         **kwargs,
     ):
@@ -57,6 +59,7 @@ class MCDDataModule(UWBDataModule):
         self.label_source = label_source
         self.tags = tags
         self.on_missing = on_missing
+        self.optional = set(optional or [])
         self.names = {"train": list(train or []), "val": list(val or []), "test": list(test or [])}
         overlap = set(self.names["test"]) & (set(self.names["train"]) | set(self.names["val"]))
         if overlap:
@@ -79,9 +82,11 @@ class MCDDataModule(UWBDataModule):
         folder = self.label_dir()
         present = [n for n in names if (folder / f"{n}_packed.csv").is_file()]
         missing = [n for n in names if n not in present]
+        required = [n for n in missing if n not in self.optional]
+        if required and self.on_missing == "error":
+            raise ULocError(f"data.{role}: sequence(s) {', '.join(required)} not found in {folder} "
+                            "(list them in data.optional, or pass data.on_missing=skip)")
         if missing:
-            if self.on_missing == "error":
-                raise ULocError(f"data.{role}: sequence(s) {', '.join(missing)} not found in {folder}")
             log.info("data.%s: %d of %d sequences absent from %s, skipped: %s",
                      role, len(missing), len(names), folder, ", ".join(missing))
         return [read_mcd_csv(folder / f"{n}_packed.csv", name=n) for n in present]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import warnings
 
 import lightning as L
 import numpy as np
@@ -44,6 +45,7 @@ class UWBLocalizer(L.LightningModule):
         lr: float = 1e-3,
         weight_decay: float = 0.0,
         name: str = "",
+        compile: bool = False,
     ):
         super().__init__()
         if unit not in UNIT_SCALE:
@@ -62,6 +64,8 @@ class UWBLocalizer(L.LightningModule):
         self.test_results: dict[str, float] = {}
         self._test_rows: list[dict[str, torch.Tensor]] = []
         self.test_predictions: dict[str, np.ndarray] = {}
+        # torch.compile'd net, kept out of the module tree (no duplicate state_dict keys)
+        self._compiled: dict[str, object] = {}
 
     # -- scaler -------------------------------------------------------------------------
     def set_scaler(self, state: dict[str, torch.Tensor]) -> None:
@@ -85,6 +89,16 @@ class UWBLocalizer(L.LightningModule):
     # -- steps --------------------------------------------------------------------------
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Scaled inputs (B, S, D) -> scaled outputs (B, S, O)."""
+        if self.hparams.compile and not self._compiled.get("failed"):
+            if "net" not in self._compiled:
+                self._compiled["net"] = torch.compile(self.net)
+            try:
+                return self._compiled["net"](x)
+            except Exception as exc:  # no C++ compiler / Triton: run eager (a real error re-raises there)
+                self._compiled = {"failed": True}
+                warnings.warn(f"model.compile: torch.compile failed ({type(exc).__name__}: "
+                              f"{str(exc).strip().splitlines()[0][:200] if str(exc).strip() else ''}); "
+                              "running the network eagerly", RuntimeWarning, stacklevel=2)
         return self.net(x)
 
     def training_step(self, batch, batch_idx):
@@ -126,13 +140,13 @@ class UWBLocalizer(L.LightningModule):
         unit, scale = self.hparams.unit, UNIT_SCALE[self.hparams.unit]
         out = self.test_rmse.compute()
         results = {metric_key("test", unit): float(out["overall"]) * scale}
-        for name, value, count in zip(self.test_names, out["per_group"], out["count"]):
+        for name, value, count in zip(self.test_names, out["per_group"], out["count"], strict=True):
             if count > 0:
                 results[metric_key("test", unit, name)] = float(value) * scale
         for key, value in results.items():
             self.log(key, value)
         self.test_results = results
-        self.test_counts = {name: int(c) for name, c in zip(self.test_names, out["count"])}
+        self.test_counts = {name: int(c) for name, c in zip(self.test_names, out["count"], strict=True)}
         rows = self._test_rows
         self.test_predictions = {
             k: torch.cat([r[k] for r in rows]).numpy() for k in ("seq", "end", "pred", "target")
@@ -143,6 +157,8 @@ class UWBLocalizer(L.LightningModule):
         # the run's config as plain data, so `test` can rebuild the data module
         if getattr(self, "uloc_config", None) is not None:
             checkpoint["uloc_config"] = self.uloc_config
+        if getattr(self, "mlflow_run_id", None):
+            checkpoint["uloc_mlflow_run_id"] = self.mlflow_run_id
 
     # -- optimisation -------------------------------------------------------------------
     def configure_optimizers(self):
@@ -152,7 +168,10 @@ class UWBLocalizer(L.LightningModule):
         groups = [{"params": decay, "weight_decay": self.hparams.weight_decay}]
         if no_decay:
             groups.append({"params": no_decay, "weight_decay": 0.0})
-        return torch.optim.Adam(groups, lr=self.hparams.lr)
+        # the fused kernel (CPU and CUDA) is ~3x faster than the per-tensor loop here
+        fused = all(p.dtype in (torch.float32, torch.float64) and p.device.type in ("cpu", "cuda")
+                    for g in groups for p in g["params"])
+        return torch.optim.Adam(groups, lr=self.hparams.lr, fused=fused or None)
 
 
 def count_parameters(module: nn.Module) -> str:

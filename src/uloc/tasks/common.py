@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -119,7 +120,7 @@ def run_tags(cfg: DictConfig, dm: UWBDataModule, model_name: str) -> dict[str, s
     }
 
 
-def build_loggers(cfg: DictConfig, tags: dict[str, str]) -> list:
+def build_loggers(cfg: DictConfig, tags: dict[str, str], run_id: str | None = None) -> list:
     loggers = []
     for name, lcfg in (cfg.get("logger") or {}).items():
         if lcfg is None or "_target_" not in lcfg:
@@ -130,6 +131,8 @@ def build_loggers(cfg: DictConfig, tags: dict[str, str]) -> list:
             uri = str(lcfg.get("tracking_uri") or "")
             if lcfg.get("artifact_location") is None and uri == "sqlite:///mlflow.db":
                 kwargs["artifact_location"] = Path("mlartifacts").resolve().as_uri()
+            if run_id:
+                kwargs["run_id"] = run_id  # a resumed fit continues its run
         try:
             loggers.append(hydra.utils.instantiate(lcfg, **kwargs))
         except hydra.errors.InstantiationException as exc:
@@ -147,7 +150,10 @@ def build_callbacks(cfg: DictConfig, monitor: str) -> list:
         kwargs = {}
         if ccfg.get("monitor") == "auto":
             kwargs["monitor"] = monitor
-        callbacks.append(hydra.utils.instantiate(ccfg, **kwargs))
+        try:
+            callbacks.append(hydra.utils.instantiate(ccfg, **kwargs))
+        except hydra.errors.InstantiationException as exc:
+            raise ULocError(f"callbacks.{name}: {str(exc.__cause__ or exc).splitlines()[0]}") from None
     return callbacks
 
 
@@ -174,10 +180,25 @@ def flatten(d: dict, prefix: str = "") -> dict[str, str]:
     return out
 
 
+#: run-control options, not hyper-parameters: not logged (a resumed run changes them)
+NOT_PARAMS = ("hydra", "ckpt_path", "paths/output_dir")
+
+
 def log_params(loggers, cfg: DictConfig) -> None:
-    params = {k: v for k, v in flatten(plain(cfg)).items() if not k.startswith("hydra")}
+    """The resolved config as parameters; a resumed run logs only what it has not logged yet
+    (MLflow refuses to change a logged parameter)."""
+    params = {k: v for k, v in flatten(plain(cfg)).items() if not k.startswith(NOT_PARAMS)}
     for lg in loggers:
-        lg.log_hyperparams(params)
+        if isinstance(lg, MLFlowLogger):
+            logged = lg.experiment.get_run(lg.run_id).data.params
+            params_here = {k: v for k, v in params.items() if k not in logged}
+            changed = sorted(k for k, v in params.items() if k in logged and logged[k] != v[:6000])
+            if changed:
+                log.warning("MLflow run %s: parameters changed since it was logged, kept the first values: %s",
+                            lg.run_id, ", ".join(changed))
+            lg.log_hyperparams(params_here)
+        else:
+            lg.log_hyperparams(params)
 
 
 def describe_model(model: UWBLocalizer, name: str) -> None:
@@ -235,6 +256,27 @@ def finish_test(cfg, model: UWBLocalizer, dm: UWBDataModule, loggers, extra: dic
                 mlf.experiment.log_artifact(mlf.run_id, str(path))
         print(f"[uloc] MLflow run {mlf.run_id} in {mlf._tracking_uri} (experiment {mlf._experiment_name})")
     return metrics
+
+
+@contextlib.contextmanager
+def run_state(cfg, loggers):
+    """Mark the MLflow run FAILED when the body raises, KILLED on Ctrl-C/SIGTERM (Lightning turns
+    Ctrl-C into SystemExit(1) after marking it FAILED), and keep the run's log as an artifact.
+    Nothing already logged is lost: metrics and artifacts are written as they happen."""
+    try:
+        yield
+    except BaseException as exc:
+        killed = isinstance(exc, (KeyboardInterrupt, SystemExit)) or type(exc).__name__ == "SIGTERMException"
+        mlf = mlflow_logger(loggers)
+        if mlf is not None and mlf._initialized:
+            try:
+                for path in Path(str(cfg.paths.output_dir)).glob("*.log"):
+                    mlf.experiment.log_artifact(mlf.run_id, str(path))
+                mlf.experiment.set_tag(mlf.run_id, "error", f"{type(exc).__name__}: {str(exc)[:500]}")
+                mlf.experiment.set_terminated(mlf.run_id, "KILLED" if killed else "FAILED")
+            except Exception as log_exc:  # the store itself failing must not hide the real error
+                log.warning("could not mark the MLflow run: %s", log_exc)
+        raise
 
 
 def set_threads() -> None:

@@ -21,6 +21,7 @@ def fit(cfg: DictConfig) -> tuple[dict[str, float], dict]:
     common.set_threads()
     L.seed_everything(int(cfg.seed), workers=True, verbose=False)
     dm = common.build_datamodule(cfg.data)
+    dm.shuffle_seed = int(cfg.seed)
     dm.setup("fit")
     model = common.build_module(cfg.model, dm)
     model.uloc_config = common.plain(cfg, resolve=False)
@@ -32,14 +33,24 @@ def fit(cfg: DictConfig) -> tuple[dict[str, float], dict]:
 
     monitor = metric_key("val", dm.unit)
     callbacks = common.build_callbacks(cfg, monitor)
-    loggers = common.build_loggers(cfg, common.run_tags(cfg, dm, name))
-    common.log_params(loggers, cfg)
-    trainer = common.build_trainer(cfg, callbacks, loggers)
     ckpt_path = cfg.get("ckpt_path")
+    run_id = None
     if ckpt_path:
-        load_checkpoint(ckpt_path)  # refuse an unsafe or corrupt file before Lightning opens it
-    trainer.fit(model, datamodule=dm, ckpt_path=ckpt_path)
+        # refuse an unsafe or corrupt file before Lightning opens it; continue its MLflow run
+        run_id = load_checkpoint(ckpt_path).get("uloc_mlflow_run_id")
+        print(f"[uloc] resuming from {ckpt_path}", flush=True)
+    loggers = common.build_loggers(cfg, common.run_tags(cfg, dm, name), run_id=run_id)
+    trainer = common.build_trainer(cfg, callbacks, loggers)
+    with common.run_state(cfg, loggers):
+        common.log_params(loggers, cfg)
+        mlf = common.mlflow_logger(loggers)
+        model.mlflow_run_id = mlf.run_id if mlf is not None else None
+        trainer.fit(model, datamodule=dm, ckpt_path=ckpt_path, weights_only=True)
+        return _test_best(cfg, model, dm, trainer, callbacks, loggers)
 
+
+def _test_best(cfg, model, dm, trainer, callbacks, loggers):
+    """Test the best checkpoint (else the final weights), write and log the results."""
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if v.numel() == 1}
     objects = {"datamodule": dm, "model": model, "trainer": trainer, "loggers": loggers}
     if not cfg.get("test_after_fit", True):

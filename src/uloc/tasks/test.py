@@ -44,8 +44,9 @@ def test(cfg: DictConfig) -> tuple[dict[str, float], dict]:
     name = str(model.hparams.get("name") or type(model.net).__name__)
     common.describe_model(model, name)
     loggers = common.build_loggers(cfg, common.run_tags(cfg, dm, name))
-    common.log_params(loggers, cfg)
     trainer = common.build_trainer(cfg, [], loggers)
-    trainer.test(model, datamodule=dm, verbose=False)
-    metrics = common.finish_test(cfg, model, dm, loggers)
+    with common.run_state(cfg, loggers):
+        common.log_params(loggers, cfg)
+        trainer.test(model, datamodule=dm, verbose=False)
+        metrics = common.finish_test(cfg, model, dm, loggers)
     return metrics, {"datamodule": dm, "model": model, "trainer": trainer, "loggers": loggers}

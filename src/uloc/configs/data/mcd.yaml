@@ -13,8 +13,12 @@ num_workers: 0
 # validation: the last val_fraction of every training sequence (no window crosses the cut);
 # sequences listed in `val` are added whole. Test sequences are never used for validation.
 val_fraction: 0.1
-# the paper's split; sequences absent from the data root are skipped (on_missing: error to refuse)
-on_missing: skip
+# the paper's split. A named sequence that is absent is an error, except those in `optional`
+# (the paper's sequences our copy of MCD lacks: skipped with one log line); on_missing: skip
+# skips any absent sequence.
+on_missing: error
+optional: [ntu_day_01, ntu_day_03, ntu_day_07, ntu_day_08, ntu_night_01, ntu_night_02, ntu_night_05,
+           ntu_night_06, ntu_night_07, ntu_night_08, ntu_night_10, ntu_night_11]
 train: [ntu_day_01, ntu_day_03, ntu_day_04, ntu_day_05, ntu_day_06, ntu_day_07, ntu_day_08, ntu_day_09,
         ntu_night_01, ntu_night_03, ntu_night_05, ntu_night_06, ntu_night_07, ntu_night_08, ntu_night_09,
         ntu_night_10, ntu_night_11, ntu_night_12]

@@ -9,3 +9,4 @@ net:
   hidden: [256, 128, 64]
 lr: 1.0e-3
 weight_decay: 0.0
+compile: false            # true: torch.compile the network (eager fallback with a warning)

@@ -1,0 +1,157 @@
+"""Training and inference speed of ULOC's Mamba network: ours against mambapy, in one run.
+
+    pip install -e .[bench]          # mambapy 1.2.0, the paper's implementation
+    python benchmarks/mamba_speed.py [--json] [--batch 64] [--infer-batch 512] [--seconds 8]
+
+Same model, same size, same function on both sides: Linear(20 -> 128) + ReLU, + position
+embedding, 4 Mamba blocks (d_model 128, d_state 16, expand 2, d_conv 4), ReLU, Linear(128 -> 6);
+training = forward + MSE + backward + Adam step on a batch of windows of S = 20 steps; inference =
+forward under no_grad. Reports windows per second (median of repeated timed blocks).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import sys
+import time
+
+import torch
+from torch import nn
+
+from uloc.models.mamba import MambaLocalizer
+
+
+class MambapyLocalizer(nn.Module):
+    """The paper's network built on mambapy's Mamba (its parallel scan)."""
+
+    def __init__(self, input_dim, output_dim, d_model=128, n_layers=4, seq_len=20, pscan=True):
+        super().__init__()
+        from mambapy.mamba import Mamba, MambaConfig
+
+        self.embed = nn.Linear(input_dim, d_model)
+        self.pos = nn.Parameter(torch.zeros(seq_len, d_model))
+        self.mamba = Mamba(MambaConfig(d_model=d_model, n_layers=n_layers, pscan=pscan))
+        self.head = nn.Linear(d_model, output_dim)
+
+    def forward(self, x):
+        h = torch.relu(self.embed(x)) + self.pos[: x.shape[1]]
+        return self.head(torch.relu(self.mamba(h)))
+
+
+def timed(fn, seconds: float, warmup: int = 3) -> float:
+    """Median seconds per call over blocks of calls filling ``seconds``."""
+    for _ in range(warmup):
+        fn()
+    t0 = time.perf_counter()
+    fn()
+    once = max(time.perf_counter() - t0, 1e-6)
+    per_block = max(1, int(0.5 / once))
+    samples = []
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end or len(samples) < 3:
+        t0 = time.perf_counter()
+        for _ in range(per_block):
+            fn()
+        samples.append((time.perf_counter() - t0) / per_block)
+    return statistics.median(samples)
+
+
+def measure(net: nn.Module, batch: int, infer_batch: int, seq_len: int, n_in: int, n_out: int, seconds: float,
+            compile: bool = False):
+    """(training, inference) windows/s of ``net``; ``compile``: torch.compile it first (the
+    compile time is excluded: it is paid once per run)."""
+    torch.manual_seed(0)
+    fused = True  # the same fused Adam on both sides (what UWBLocalizer uses)
+    model = torch.compile(net) if compile else net
+    x = torch.rand(batch, seq_len, n_in)
+    y = torch.rand(batch, seq_len, n_out)
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3, fused=fused)
+
+    def train_step():
+        opt.zero_grad(set_to_none=True)
+        loss = nn.functional.mse_loss(model(x), y)
+        loss.backward()
+        opt.step()
+
+    xi = torch.rand(infer_batch, seq_len, n_in)
+
+    def infer():
+        with torch.no_grad():
+            model(xi)
+
+    net.train()
+    t_train = timed(train_step, seconds)
+    net.eval()
+    t_infer = timed(infer, seconds)
+    return batch / t_train, infer_batch / t_infer
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--json", action="store_true", help="print one JSON line")
+    ap.add_argument("--batch", type=int, default=64, help="training batch (windows)")
+    ap.add_argument("--infer-batch", type=int, default=512, help="inference batch (windows)")
+    ap.add_argument("--seq-len", type=int, default=20)
+    ap.add_argument("--seconds", type=float, default=8.0, help="timed seconds per measurement")
+    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    ap.add_argument("--scan", default="fast", help="our scan implementation")
+    ap.add_argument("--no-mambapy", action="store_true", help="skip the mambapy side")
+    ap.add_argument("--no-compile", action="store_true", help="measure our model eagerly only")
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    n_in, n_out = 20, 6
+    ours = MambaLocalizer(n_in, n_out, seq_len=args.seq_len, scan=args.scan)
+    params = sum(p.numel() for p in ours.parameters())
+    result = {
+        "params": params,
+        "batch": args.batch,
+        "infer_batch": args.infer_batch,
+        "seq_len": args.seq_len,
+        "threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "cpu": platform.processor() or platform.machine(),
+        "scan": args.scan,
+    }
+    sizes = (args.batch, args.infer_batch, args.seq_len, n_in, n_out, args.seconds)
+    result["eager_train_windows_per_s"], result["eager_infer_windows_per_s"] = measure(ours, *sizes)
+    result["compiled"] = False
+    result["train_windows_per_s"] = result["eager_train_windows_per_s"]
+    result["infer_windows_per_s"] = result["eager_infer_windows_per_s"]
+    if not args.no_compile:
+        try:
+            train, infer = measure(ours, *sizes, compile=True)
+            result.update(compiled=True, compiled_train_windows_per_s=train, compiled_infer_windows_per_s=infer,
+                          train_windows_per_s=max(train, result["train_windows_per_s"]),
+                          infer_windows_per_s=max(infer, result["infer_windows_per_s"]))
+        except Exception as exc:  # no compiler here: report the eager numbers
+            result["compile_error"] = f"{type(exc).__name__}: {str(exc).splitlines()[0][:200] if str(exc) else ''}"
+    if not args.no_mambapy:
+        try:
+            theirs = MambapyLocalizer(n_in, n_out, seq_len=args.seq_len)
+        except ImportError:
+            sys.exit("mambapy is not installed: pip install -e .[bench] (or pass --no-mambapy)")
+        result["mambapy_params"] = sum(p.numel() for p in theirs.parameters())
+        result["mambapy_train_windows_per_s"], result["mambapy_infer_windows_per_s"] = measure(theirs, *sizes)
+        result["train_speedup"] = result["train_windows_per_s"] / result["mambapy_train_windows_per_s"]
+        result["infer_speedup"] = result["infer_windows_per_s"] / result["mambapy_infer_windows_per_s"]
+    if args.json:
+        print(json.dumps(result))
+        return
+    print(f"Mamba localizer, {params:,} parameters, S={args.seq_len}, {result['threads']} threads, torch {torch.__version__}")
+    print(f"{'':<16} {'train w/s':>12} {'infer w/s':>12}   (train batch {args.batch}, infer batch {args.infer_batch})")
+    print(f"{'uloc eager':<16} {result['eager_train_windows_per_s']:>12.0f} {result['eager_infer_windows_per_s']:>12.0f}")
+    if result.get("compiled"):
+        print(f"{'uloc compiled':<16} {result['compiled_train_windows_per_s']:>12.0f} {result['compiled_infer_windows_per_s']:>12.0f}")
+    elif "compile_error" in result:
+        print(f"(torch.compile unavailable: {result['compile_error']})")
+    if "mambapy_train_windows_per_s" in result:
+        print(f"{'mambapy 1.2.0':<16} {result['mambapy_train_windows_per_s']:>12.0f} {result['mambapy_infer_windows_per_s']:>12.0f}")
+        print(f"{'speedup (best)':<16} {result['train_speedup']:>11.1f}x {result['infer_speedup']:>11.1f}x")
+
+
+if __name__ == "__main__":
+    main()

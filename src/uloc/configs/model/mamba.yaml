@@ -1,0 +1,20 @@
+# ULOC's Mamba network (uloc.models.mamba.MambaLocalizer), ~0.47 M parameters at these sizes
+_target_: uloc.models.module.UWBLocalizer
+name: mamba
+net:
+  _target_: uloc.models.mamba.MambaLocalizer
+  d_model: 128
+  n_layers: 4
+  d_state: 16
+  expand: 2
+  d_conv: 4
+  dt_rank: auto           # ceil(d_model / 16)
+  seq_len: ${data.seq_len}
+  pos_embedding: learned  # learned (the paper) | none (exact streaming at any length)
+  scan: fast              # fast (hand-written backward) | ref (plain loop, autograd)
+lr: 1.0e-3
+weight_decay: 0.0         # A_log and D never get weight decay
+# torch.compile the network (inductor fuses the scan loops into C++ kernels on CPU, Triton on
+# CUDA); falls back to eager with a warning where compiling is impossible. The first steps of a
+# run and of each new batch shape pay the compile time (~1 min on 2 CPU cores).
+compile: true

@@ -1,0 +1,10 @@
+"""ULOC's Mamba model: selective scan (reference and fast), Mamba blocks, the localizer."""
+
+from uloc.models.mamba.block import Mamba, MambaBlock, MambaConfig, ResidualBlock, RMSNorm
+from uloc.models.mamba.localizer import MambaLocalizer
+from uloc.models.mamba.scan import selective_scan, selective_scan_ref
+
+__all__ = [
+    "Mamba", "MambaBlock", "MambaConfig", "ResidualBlock", "RMSNorm", "MambaLocalizer",
+    "selective_scan", "selective_scan_ref",
+]

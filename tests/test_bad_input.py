@@ -1,0 +1,180 @@
+"""The bad-input corpus: every case exits non-zero with one line naming the file or option and
+the problem, without a traceback; property tests: the reader and the windowing raise nothing but
+the project's own error type."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from uloc.data.readers import MCD_COLUMNS, read_mcd_csv, read_ronet_csv
+from uloc.data.sim import write_sim_dataset
+from uloc.data.windows import make_windows
+from uloc.errors import ULocError
+
+
+@pytest.fixture(scope="module")
+def clean_root(tmp_path_factory):
+    return write_sim_dataset(tmp_path_factory.mktemp("root"), {"a": 300, "b": 200}, seed=4)
+
+
+def corrupt(lines: list[str], case: str) -> tuple[list[str] | bytes, str]:
+    """The file's new content and a fragment the error must contain."""
+    body = list(lines)
+    cells = body[5].split(",")
+    if case == "columns":
+        body[5] = ",".join(cells[:-2])
+        return body, "line 6: expected 67 columns, found 65"
+    if case == "text":
+        cells[10] = "n/a"
+        body[5] = ",".join(cells)
+        return body, "line 6: column 11: not a number: 'n/a'"
+    if case in ("nan", "inf"):
+        cells[8] = case
+        body[5] = ",".join(cells)
+        return body, "non-finite"
+    if case == "negative":
+        idx = next(i for i in range(7, 67, 3) if float(cells[i]) > 0)
+        cells[idx] = "-3.5"
+        body[5] = ",".join(cells)
+        return body, "line 6: negative range -3.5"
+    if case == "duplicate_t":
+        body[5] = ",".join([body[4].split(",")[0], *cells[1:]])
+        return body, "line 6: time not strictly increasing (duplicate"
+    if case == "decreasing_t":
+        body[5] = ",".join([str(float(cells[0]) - 100), *cells[1:]])
+        return body, "line 6: time not strictly increasing (decreasing"
+    if case == "empty":
+        return [], "empty file"
+    if case == "binary":
+        return bytes(np.random.default_rng(0).integers(0, 256, 5000, dtype=np.uint8)), "binary"
+    if case == "huge_value":  # a range of 1e9 m (a "1 GB" number)
+        idx = next(i for i in range(7, 67, 3) if float(cells[i]) > 0)
+        cells[idx] = "1000000000.0"
+        body[5] = ",".join(cells)
+        return body, "line 6: implausible range 1e+09"
+    raise AssertionError(case)
+
+
+CASES = ["columns", "text", "nan", "inf", "negative", "duplicate_t", "decreasing_t", "empty", "binary", "huge_value"]
+
+
+def run_fit(args, cwd, env_extra=None):
+    env = {k: v for k, v in os.environ.items() if k != "ULOC_DEBUG"}
+    env.update(env_extra or {})
+    return subprocess.run([sys.executable, "-m", "uloc", "fit", "logger=none", *args], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=300)
+
+
+def one_error_line(res) -> str:
+    assert res.returncode != 0
+    assert "Traceback" not in res.stderr, res.stderr[-3000:]
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    errors = [ln for ln in lines if ln.startswith("uloc: error:")]
+    assert len(errors) == 1, res.stderr[-3000:]
+    return errors[0]
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_corrupt_csv_case(tmp_path, clean_root, case):
+    root = tmp_path / "root"
+    import shutil
+
+    shutil.copytree(clean_root, root)
+    path = root / "sim" / "slamprior" / "a_packed.csv"
+    content, fragment = corrupt(path.read_text().splitlines(), case)
+    if isinstance(content, bytes):
+        path.write_bytes(content)
+    else:
+        path.write_text("\n".join(content) + ("\n" if content else ""))
+    res = run_fit(["data=mcd", "+data.subdir=sim", "data.train=[a]", "data.test=[b]", "data.optional=[]",
+                   f"hydra.run.dir={tmp_path / 'run'}"], tmp_path, {"ULOC_DATA_DIR": str(root)})
+    line = one_error_line(res)
+    assert str(path) in line and fragment in line, line
+
+
+@pytest.mark.parametrize("args,fragment", [
+    (["model=nosuchmodel"], "model=nosuchmodel: unknown model option"),
+    (["data=nosuchdata"], "data=nosuchdata: unknown data option"),
+    (["data=sim", "trainer.max_epochs=many"], "trainer.max_epochs='many': expected int"),
+    (["data=sim", "data.batch_size=1.5"], "data.batch_size=1.5: expected int"),
+    (["data=sim", "data.tags=tag7"], "data.tags must be one of"),
+    (["data=sim", "model.nonsense=3"], "nonsense"),
+])
+def test_bad_option(tmp_path, args, fragment):
+    line = one_error_line(run_fit([*args, f"hydra.run.dir={tmp_path / 'run'}"], tmp_path))
+    assert fragment in line, line
+
+
+def test_missing_data_root(tmp_path):
+    line = one_error_line(run_fit(["data=mcd", f"hydra.run.dir={tmp_path / 'run'}"], tmp_path,
+                                  {"ULOC_DATA_DIR": str(tmp_path / "absent")}))
+    assert str(tmp_path / "absent") in line and "ULOC_DATA_DIR" in line
+
+
+def test_sequence_named_but_absent(tmp_path, clean_root):
+    line = one_error_line(run_fit(["data=mcd", "+data.subdir=sim", "data.train=[a,zzz]", "data.test=[b]",
+                                   f"hydra.run.dir={tmp_path / 'run'}"], tmp_path, {"ULOC_DATA_DIR": str(clean_root)}))
+    assert "data.train: sequence(s) zzz not found" in line
+
+
+def test_debug_flag_shows_traceback(tmp_path):
+    env = {**os.environ, "ULOC_DEBUG": "1", "ULOC_DATA_DIR": str(tmp_path / "absent")}
+    res = subprocess.run([sys.executable, "-m", "uloc", "fit", "data=mcd", "logger=none",
+                          f"hydra.run.dir={tmp_path / 'run'}"], cwd=tmp_path, env=env, capture_output=True,
+                         text=True, timeout=300)
+    assert res.returncode != 0 and "Traceback" in res.stderr
+
+
+# -- property tests ---------------------------------------------------------------------------
+
+HEADER = "# " + ",".join(MCD_COLUMNS) + "\n"
+cell = st.one_of(st.floats(allow_nan=True, allow_infinity=True).map(repr),
+                 st.integers(-10**12, 10**12).map(str), st.text(max_size=6), st.just(""))
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(rows=st.lists(st.lists(cell, min_size=60, max_size=70), max_size=6), header=st.booleans())
+def test_mcd_reader_raises_only_its_own_error(rows, header):
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "x_packed.csv"
+        path.write_text((HEADER if header else "") + "".join(",".join(r) + "\n" for r in rows))
+        try:
+            seq = read_mcd_csv(path)
+        except ULocError as exc:
+            assert str(path) in str(exc)
+        else:
+            assert np.isfinite(seq.ranges).all() and (np.diff(seq.t) > 0).all()
+
+
+@settings(max_examples=150, deadline=None)
+@given(data=st.binary(max_size=600))
+def test_readers_on_random_bytes(data):
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "x.csv"
+        path.write_bytes(data)
+        for reader in (read_mcd_csv, read_ronet_csv):
+            try:
+                reader(path)
+            except ULocError:
+                pass
+
+
+@settings(max_examples=150, deadline=None)
+@given(t=st.lists(st.floats(allow_nan=True, allow_infinity=True), max_size=40),
+       seq_len=st.integers(-3, 30), min_anchors=st.integers(-2, 5))
+def test_windowing_raises_only_its_own_error(t, seq_len, min_anchors):
+    heard = np.arange(len(t)) % 3
+    try:
+        out = make_windows(np.asarray(t, dtype=float), heard, seq_len, min_anchors)
+    except ULocError:
+        return
+    assert out.dtype == np.int64 and (out >= 0).all() and (out <= max(len(t) - seq_len, 0)).all()

@@ -1,0 +1,160 @@
+"""The Mamba scan and model: parity with the reference (float64, values and gradients), with
+mambapy's block, and streaming."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from uloc.models.mamba import MambaLocalizer, selective_scan, selective_scan_ref
+from uloc.models.mamba import scan as S
+from uloc.models.mamba.block import MambaConfig, ResidualBlock
+from uloc.models.mamba.localizer import RollingWindow
+
+
+def scan_inputs(batch, length, dim=6, n=4, seed=0, dtype=torch.float64):
+    g = torch.Generator().manual_seed(seed)
+
+    def r(*shape, scale=1.0):
+        return (torch.randn(*shape, generator=g, dtype=dtype) * scale).requires_grad_()
+
+    return {
+        "u": r(batch, length, dim),
+        "delta": r(batch, length, dim, scale=0.5),
+        "A": (-torch.rand(dim, n, generator=g, dtype=dtype) * 3 - 0.1).requires_grad_(),
+        "B": r(batch, length, n),
+        "C": r(batch, length, n),
+        "D": r(dim),
+        "z": r(batch, length, dim),
+        "delta_bias": r(dim, scale=0.3),
+    }
+
+
+def values_and_grads(fn, inputs, **kw):
+    for t in inputs.values():
+        t.grad = None
+    y = fn(**inputs, delta_softplus=True, **kw)
+    weights = torch.linspace(-1, 1, y.numel(), dtype=y.dtype).reshape(y.shape)  # a non-trivial dL/dy
+    (y * weights).sum().backward()
+    return y.detach().clone(), {k: t.grad.clone() for k, t in inputs.items()}
+
+
+@pytest.mark.parametrize("length", [1, 7, 20, 64])
+@pytest.mark.parametrize("batch", [1, 5])
+@pytest.mark.parametrize("impl", ["eager", "loop"])
+def test_fast_scan_matches_reference_float64(length, batch, impl, monkeypatch):
+    inputs = scan_inputs(batch, length, seed=length * 10 + batch)
+    y_ref, g_ref = values_and_grads(selective_scan_ref, inputs)
+    if impl == "loop":  # the loops that torch.compile fuses, run eagerly
+        monkeypatch.setattr(S, "_EagerScanFn", S._LoopScanFn)
+    y, g = values_and_grads(selective_scan, inputs)
+    assert y.dtype == torch.float64
+    torch.testing.assert_close(y, y_ref, rtol=1e-10, atol=1e-10)
+    for key in inputs:
+        torch.testing.assert_close(g[key], g_ref[key], rtol=1e-9, atol=1e-9, msg=f"grad {key}")
+
+
+def test_scan_without_grad_matches():
+    inputs = {k: v.detach() for k, v in scan_inputs(3, 20, seed=1).items()}
+    with torch.no_grad():
+        torch.testing.assert_close(selective_scan(**inputs, delta_softplus=True),
+                                   selective_scan_ref(**inputs, delta_softplus=True), rtol=1e-10, atol=1e-10)
+
+
+def test_parity_detects_a_perturbed_scan(monkeypatch):
+    """The parity check is not vacuous: a slightly wrong recurrence fails it."""
+    inputs = scan_inputs(2, 20, seed=3)
+    y_ref, _ = values_and_grads(selective_scan_ref, inputs)
+    original = S._eager_forward
+
+    def perturbed(u, delta, A, Bm, Cm, keep_states):
+        return original(u, delta * (1 + 1e-6), A, Bm, Cm, keep_states)
+
+    monkeypatch.setattr(S, "_eager_forward", perturbed)
+    y, _ = values_and_grads(selective_scan, inputs)
+    assert not torch.allclose(y, y_ref, rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.slow
+def test_compiled_scan_matches_reference():
+    """torch.compile'd kernels (CPU inductor): same numbers as the reference in float32."""
+    inputs = scan_inputs(3, 20, dim=16, n=4, seed=7, dtype=torch.float32)
+    y_ref, g_ref = values_and_grads(selective_scan_ref, inputs)
+    y, g = values_and_grads(selective_scan, inputs, backend="compiled")
+    if not S._COMPILE_OK:
+        pytest.skip("torch.compile unavailable on this machine (the eager fallback ran)")
+    torch.testing.assert_close(y, y_ref, rtol=1e-5, atol=1e-5)
+    for key in inputs:
+        torch.testing.assert_close(g[key], g_ref[key], rtol=1e-4, atol=1e-4, msg=f"grad {key}")
+
+
+def test_block_matches_mambapy():
+    mp = pytest.importorskip("mambapy.mamba", reason="mambapy not installed (pip install -e .[bench])")
+    torch.manual_seed(0)
+    theirs = mp.ResidualBlock(mp.MambaConfig(d_model=32, n_layers=1, d_state=8, pscan=True))
+    ours = ResidualBlock(MambaConfig(d_model=32, d_state=8))
+    missing = ours.load_state_dict(theirs.state_dict(), strict=True)
+    assert not missing.missing_keys and not missing.unexpected_keys
+    x = torch.randn(4, 20, 32)
+    with torch.no_grad():
+        torch.testing.assert_close(ours(x), theirs(x), rtol=1e-5, atol=1e-5)
+    # gradients through the block agree too
+    x1, x2 = x.clone().requires_grad_(), x.clone().requires_grad_()
+    ours(x1).square().sum().backward()
+    theirs(x2).square().sum().backward()
+    torch.testing.assert_close(x1.grad, x2.grad, rtol=1e-4, atol=1e-4)
+
+
+def test_model_shapes_params_and_init():
+    net = MambaLocalizer(20, 6)
+    assert 400_000 < sum(p.numel() for p in net.parameters()) < 500_000
+    mixer = net.mamba.layers[0].mixer
+    assert mixer.cfg.dt_rank == 8
+    torch.testing.assert_close(-torch.exp(mixer.A_log[0]), -torch.arange(1, 17, dtype=torch.float32))
+    assert torch.all(mixer.D == 1) and mixer.A_log._no_weight_decay and mixer.D._no_weight_decay
+    dt = torch.nn.functional.softplus(mixer.dt_proj.bias)
+    assert dt.min() >= 1e-4 - 1e-7 and dt.max() <= 0.1 + 1e-6
+    assert net(torch.rand(3, 20, 20)).shape == (3, 20, 6)
+    with pytest.raises(ValueError, match="seq_len"):
+        net(torch.rand(1, 21, 20))
+
+
+def test_no_weight_decay_on_A_log_and_D():
+    from uloc.models.module import UWBLocalizer
+
+    m = UWBLocalizer({"_target_": "uloc.models.mamba.MambaLocalizer", "d_model": 16, "n_layers": 1},
+                     input_dim=4, output_dim=3, num_tags=1, weight_decay=0.1)
+    groups = m.configure_optimizers().param_groups
+    no_decay = [g for g in groups if g["weight_decay"] == 0.0][0]["params"]
+    assert len(no_decay) == 2 and all(p.dim() in (1, 2) for p in no_decay)
+
+
+@pytest.mark.parametrize("pos", ["none", "learned"])
+def test_step_reproduces_forward(pos):
+    torch.manual_seed(1)
+    seq_len = 12
+    net = MambaLocalizer(5, 3, d_model=16, n_layers=2, d_state=4, seq_len=seq_len, pos_embedding=pos).double().eval()
+    steps = 30 if pos == "none" else seq_len  # learned: defined for the window it was trained on
+    x = torch.randn(2, steps, 5, dtype=torch.float64)
+    with torch.no_grad():
+        full = net(x)
+        state = net.init_state(2, dtype=torch.float64)
+        outs = []
+        for t in range(steps):
+            out, state = net.step(x[:, t], state)
+            outs.append(out)
+    torch.testing.assert_close(torch.stack(outs, 1), full, rtol=1e-10, atol=1e-10)
+    if pos == "learned":
+        with pytest.raises(ValueError, match="RollingWindow"):
+            net.step(x[:, 0], state)
+
+
+def test_rolling_window_is_batch_mode():
+    torch.manual_seed(2)
+    net = MambaLocalizer(5, 3, d_model=16, n_layers=1, d_state=4, seq_len=8).eval()
+    stream = RollingWindow(net, 8)
+    x = torch.randn(1, 20, 5)
+    for t in range(20):
+        out = stream(x[:, t])
+    with torch.no_grad():
+        torch.testing.assert_close(out, net(x[:, -8:])[:, -1])
