@@ -25,8 +25,9 @@ def test_fit_each_model_writes_metrics(tmp_path, model):
     cfg = compose_cfg(tmp_path, [f"model={model}", *TINY_SIM, "logger=none"])
     metrics, objects = fit(cfg)
     out = json.loads((tmp_path / "out" / "metrics.json").read_text())
-    assert set(out) == {"test/rmse", "test/rmse/sim_test_0", "test/rmse/sim_test_1"}
-    assert all(v > 0 and v == v for v in out.values())
+    assert {"test/rmse", "test/rmse/sim_test_0", "test/rmse/sim_test_1", "test/rmse_G", "test/rmse_G_xy/sim_test_1",
+            "test/frac_uncovered", "test/rmse_covered"} <= set(out)
+    assert all(v >= 0 and v == v for v in out.values())
     assert metrics["test/rmse"] == pytest.approx(out["test/rmse"])
     assert (tmp_path / "out" / "predictions.csv").is_file()
     assert objects["best_checkpoint"].endswith(".ckpt")

@@ -21,6 +21,9 @@ from uloc.errors import ULocError
 VERBS = {
     "fit": ("uloc.tasks.fit", "fit", "train a model, then test its best checkpoint"),
     "test": ("uloc.tasks.test", "test", "score a checkpoint: test ckpt_path=<file.ckpt>"),
+    "aggregate": ("uloc.tasks.aggregate", "aggregate_task",
+                  "mean ± std over seeds from the MLflow store: aggregate model_name=mamba data_name=mcd"),
+    "report": ("uloc.tasks.aggregate", "report_task", "the results table from the MLflow store: report data_name=mcd"),
 }
 GROUPS = ("data", "model", "trainer", "callbacks", "logger", "experiment", "paths")
 
@@ -53,6 +56,8 @@ def usage() -> str:
         "  python -m uloc fit model=gru data=sim trainer.max_epochs=3",
         "  python -m uloc fit -m model=gru,lstm seed=0,1,2",
         "  python -m uloc test ckpt_path=outputs/fit/<run>/checkpoints/last.ckpt",
+        "  python -m uloc fit -m experiment=paper_mcd model=mamba seed=0,1,2,3,4   # + seed average",
+        "  python -m uloc report data_name=mcd",
         "  python -m uloc fit --cfg job        # print the composed config",
         "",
         "data root: ULOC_DATA_DIR (default ./data) or data.root=<folder>;",

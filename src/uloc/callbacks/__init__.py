@@ -1,6 +1,7 @@
 """Lightning callbacks of the project."""
 
 from uloc.callbacks.fault import FaultInjection
+from uloc.callbacks.lr import StepLR
 from uloc.callbacks.timing import EpochTimer
 
-__all__ = ["EpochTimer", "FaultInjection"]
+__all__ = ["EpochTimer", "FaultInjection", "StepLR"]

@@ -26,3 +26,8 @@ hydra:
     subdir: ${hydra.job.num}
   job:
     chdir: false
+  callbacks:
+    # a multirun (-m ... seed=0,1,2,3,4) ends with the seed average (aggregate.csv/.md in the
+    # sweep directory, an MLflow parent run with the seeds as children)
+    aggregate_seeds:
+      _target_: uloc.evaluation.aggregate.AggregateSeeds

@@ -130,9 +130,12 @@ class UWBDataModule(L.LightningDataModule):
         features: str = "ranges",
         tag_index: tuple[int, ...] = (0, 1),
         name: str = "",
+        coverage_radius: float | None = None,
     ):
         super().__init__()
         self.name = name or type(self).__name__
+        #: test positions farther than this from every training position are "uncovered"
+        self.coverage_radius = None if coverage_radius is None else float(coverage_radius)
         if features not in FEATURES:
             raise ULocError(f"data.features must be one of {'|'.join(FEATURES)}, got {features!r}")
         if not 0.0 <= float(val_fraction) < 1.0:
@@ -282,6 +285,34 @@ class UWBDataModule(L.LightningDataModule):
             split = self.splits[role]
             log.info("%s: %d windows from %d sequences (%s)", role, len(split.starts), len(split.names),
                      ", ".join(f"{k} {v}" for k, v in split.counts.items()))
+
+    # -- extra scores -------------------------------------------------------------------
+    def midpoints(self, flat: np.ndarray) -> np.ndarray:
+        """(N, num_tags * pos_dim) positions -> (N, pos_dim) tag midpoints."""
+        return flat.reshape(len(flat), self.num_tags, self.pos_dim).mean(axis=1)
+
+    def train_positions(self) -> np.ndarray | None:
+        """Labelled tag midpoints of the training rows (loaded when only testing), or None."""
+        if "train" not in self.splits:
+            try:
+                self.splits["train"] = self._build_split(self.load_sequences("train"))
+            except Exception as exc:  # training files absent where a checkpoint is tested
+                log.info("coverage scores skipped: training sequences unavailable (%s)", exc)
+                return None
+        y = self.splits["train"].y
+        return self.midpoints(y) if len(y) else None
+
+    def extra_scores(self, predictions: dict[str, np.ndarray], scale: float) -> dict[str, float]:
+        """Scores beyond the paper's metric for the test predictions (see ``uloc.evaluation``)."""
+        from uloc.evaluation.scoring import coverage_scores
+
+        if not predictions or self.coverage_radius is None:
+            return {}
+        train = self.train_positions()
+        if train is None:
+            return {}
+        return coverage_scores(self.splits["test"].names, predictions["seq"], self.midpoints(predictions["pred"]),
+                               self.midpoints(predictions["target"]), train, self.coverage_radius, scale)
 
     def dataset(self, role: str) -> WindowDataset:
         split = self.splits[role]

@@ -47,13 +47,14 @@ class MCDDataModule(UWBDataModule):
         on_missing: str = "error",
         optional: list[str] | None = None,
         subdir: str = "mcd",
+        coverage_radius: float | None = 10.0,
         **kwargs,
     ):
         if label_source not in LABEL_SOURCES:
             raise ULocError(f"data.label_source must be one of {'|'.join(LABEL_SOURCES)}, got {label_source!r}")
         if on_missing not in ON_MISSING:
             raise ULocError(f"data.on_missing must be one of {'|'.join(ON_MISSING)}, got {on_missing!r}")
-        super().__init__(tag_index=parse_tags(tags), **kwargs)
+        super().__init__(tag_index=parse_tags(tags), coverage_radius=coverage_radius, **kwargs)
         self.root = root
         self.subdir = subdir
         self.label_source = label_source
@@ -90,3 +91,38 @@ class MCDDataModule(UWBDataModule):
             log.info("data.%s: %d of %d sequences absent from %s, skipped: %s",
                      role, len(missing), len(names), folder, ", ".join(missing))
         return [read_mcd_csv(folder / f"{n}_packed.csv", name=n) for n in present]
+
+    # -- frame G ------------------------------------------------------------------------
+    def site(self):
+        """The site file (anchors, T_G_L), or None when the data has none."""
+        from uloc.evaluation.site import load_site
+
+        path = resolve_root(self.root, "the site file") / self.subdir / "site.yaml"
+        return load_site(path) if path.is_file() else None
+
+    def truth(self, names: list[str]) -> dict:
+        """{name: (t, tag positions (T, num_tags, 3) in G)} from the gndtruth files present."""
+        folder = resolve_root(self.root, "gndtruth") / self.subdir / "gndtruth"
+        out = {}
+        for name in names:
+            path = folder / f"{name}_packed.csv"
+            if path.is_file():
+                seq = read_mcd_csv(path, name=name)
+                out[name] = (seq.t, seq.pos[:, list(self.tag_index), :])
+        return out
+
+    def extra_scores(self, predictions, scale):
+        """Coverage split, plus the RMSE against the survey-grade truth in frame G (predictions of a
+        model trained on slamprior labels are mapped from L into G with T_G_L first)."""
+        from uloc.evaluation.scoring import frame_g_scores
+
+        out = super().extra_scores(predictions, scale)
+        site = self.site() if predictions else None
+        if site is None:
+            return out
+        split = self.splits["test"]
+        to_g = site.to_g if self.label_source == "slamprior" else (lambda p: p)
+        pred = predictions["pred"].reshape(len(predictions["pred"]), self.num_tags, 3)
+        out.update(frame_g_scores(split.names, predictions["seq"], split.t[predictions["end"]], pred,
+                                  self.truth(split.names), to_g, scale))
+        return out

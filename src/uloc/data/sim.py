@@ -15,6 +15,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 from uloc.data.mcd import MCDDataModule
 from uloc.data.readers import MCD_COLUMNS
@@ -110,7 +111,10 @@ def write_sim_dataset(root: str | Path, sequences: dict[str, int], seed: int = 0
         for folder, rows in (("gndtruth", truth), ("slamprior", prior)):
             np.savetxt(root / "sim" / folder / f"{name}_packed.csv", rows, delimiter=",",
                        fmt="%.6f", header=header, comments="# ")
-    np.savetxt(root / "sim" / "anchors.csv", anchors, delimiter=",", fmt="%.6f", header="x,y,z", comments="# ")
+    # the site file: anchors in G; slamprior labels are truth plus a bias, in the same frame
+    site = {"anchors": {f"anchor_{a}": [float(v) for v in anchors[a]] for a in range(len(anchors))},
+            "T_G_L": np.eye(4).tolist()}
+    (root / "sim" / "site.yaml").write_text(yaml.safe_dump(site, sort_keys=False))
     return root
 
 

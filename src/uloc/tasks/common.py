@@ -110,14 +110,24 @@ def build_module(model_cfg: DictConfig, dm: UWBDataModule) -> UWBLocalizer:
 
 
 def run_tags(cfg: DictConfig, dm: UWBDataModule, model_name: str) -> dict[str, str]:
-    return {
+    """MLflow tags to filter and compare runs by; ``ablation`` names what differs from the paper's
+    main setting (slamprior labels, both tags); ``sweep`` groups the runs of one multirun."""
+    label_source = str(getattr(dm, "label_source", "none"))
+    tags = str(getattr(dm, "tags", "tag0"))
+    ablation = [a for a, on in (("gndtruth_labels", label_source == "gndtruth"),
+                                ("one_tag", tags in ("tag0", "tag1"))) if on]
+    out = {
         "model": model_name,
         "data": dm.name,
-        "label_source": str(getattr(dm, "label_source", "none")),
-        "tags": str(getattr(dm, "tags", "tag0")),
+        "label_source": label_source,
+        "tags": tags,
+        "ablation": "+".join(ablation) or "none",
         "seed": str(cfg.seed),
         "task": str(cfg.task_name),
     }
+    if os.environ.get("ULOC_SWEEP_ID"):
+        out["sweep"] = os.environ["ULOC_SWEEP_ID"]
+    return out
 
 
 def build_loggers(cfg: DictConfig, tags: dict[str, str], run_id: str | None = None) -> list:
@@ -225,35 +235,85 @@ def write_predictions(path: Path, model: UWBLocalizer, dm: UWBDataModule) -> Pat
     return path
 
 
-def format_table(results: dict[str, float], counts: dict[str, int], unit: str) -> str:
-    rows = [(k.rsplit("/", 1)[-1], v) for k, v in results.items() if k.count("/") >= 2]
-    overall = next(v for k, v in results.items() if k.count("/") == 1)
-    width = max([len("overall")] + [len(n) for n, _ in rows])
-    lines = [f"{'sequence':<{width}}  {'windows':>8}  {'RMSE [' + unit + ']':>10}", "-" * (width + 22)]
-    for name, value in rows:
-        lines.append(f"{name:<{width}}  {counts.get(name, 0):>8}  {value:>10.3f}")
-    lines.append("-" * (width + 22))
-    lines.append(f"{'overall':<{width}}  {sum(counts.values()):>8}  {overall:>10.3f}")
+#: table columns: (heading, metric key prefix)
+COLUMNS = [("RMSE", "rmse"), ("RMSE_G", "rmse_G"), ("RMSE_G_xy", "rmse_G_xy"),
+           ("uncov.", "frac_uncovered"), ("covered", "rmse_covered"), ("uncovered", "rmse_uncovered")]
+
+
+def format_table(metrics: dict[str, float], names: list[str], counts: dict[str, int], unit: str) -> str:
+    """Per-sequence table of the test metrics present (RMSE in ``unit``; ``uncov.`` a fraction)."""
+    base = "rmse" if unit == "m" else f"rmse_{unit}"
+    cols = [(h, base if k == "rmse" else k) for h, k in COLUMNS if f"test/{base if k == 'rmse' else k}" in metrics]
+    width = max([len("overall"), *(len(n) for n in names)])
+    head = f"{'sequence':<{width}}  {'windows':>8}" + "".join(f"  {h:>10}" for h, _ in cols)
+    lines = [head, "-" * len(head)]
+    for name in [*names, None]:
+        if name is None:
+            lines.append("-" * len(head))
+        suffix = "" if name is None else f"/{name}"
+        count = sum(counts.values()) if name is None else counts.get(name, 0)
+        cells = "".join(f"  {metrics.get(f'test/{k}{suffix}', float('nan')):>10.3f}" for _, k in cols)
+        lines.append(f"{name or 'overall':<{width}}  {count:>8}{cells}")
     return "\n".join(lines)
+
+
+def make_plots(out: Path, model: UWBLocalizer, dm: UWBDataModule, mlf) -> list[Path]:
+    """Trajectory, error-CDF and curve figures; a plotting problem is logged, never fatal."""
+    from uloc.evaluation import plots
+
+    pred = model.test_predictions
+    if not pred:
+        return []
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        scale = 100.0 if dm.unit == "cm" else 1.0
+        label_mid, pred_mid = dm.midpoints(pred["target"]), dm.midpoints(pred["pred"])
+        err = np.linalg.norm(pred_mid - label_mid, axis=1) * scale
+        site = dm.site() if hasattr(dm, "site") else None
+        to_g = site.to_g if site is not None and getattr(dm, "label_source", "") == "slamprior" else None
+        names = dm.splits["test"].names
+        paths = plots.trajectory_plots(out, names, pred["seq"], label_mid, err, site, to_g, dm.unit)
+        paths.append(plots.error_cdf(out, names, pred["seq"], err, dm.unit, str(model.hparams.get("name", ""))))
+        if mlf is not None:
+            history = {k: [(m.step, m.value) for m in mlf.experiment.get_metric_history(mlf.run_id, k)]
+                       for k in ("train/loss", "val/rmse", "val/rmse_cm", "train/lr")}
+            curve = plots.curves(out, history)
+            if curve is not None:
+                paths.append(curve)
+        return paths
+    except Exception as exc:  # figures are a convenience: never lose a run's results over them
+        log.warning("plots skipped: %s: %s", type(exc).__name__, exc)
+        return []
 
 
 def finish_test(cfg, model: UWBLocalizer, dm: UWBDataModule, loggers, extra: dict | None = None) -> dict:
     """Print the table, write metrics.json and predictions.csv, log them to MLflow."""
     out = output_dir(cfg)
     metrics = dict(model.test_results)
+    if dm.unit == "m":
+        scores = dm.extra_scores(model.test_predictions, scale=1.0)
+        metrics.update(scores)
+        for lg in loggers:
+            lg.log_metrics(scores)
     metrics.update(extra or {})
     metrics_path = out / "metrics.json"
     metrics_path.write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
     pred_path = write_predictions(out / "predictions.csv", model, dm)
     print(f"\n[uloc] test RMSE ({dm.name}, last step of each window, "
           f"{'midpoint of the tags' if dm.num_tags > 1 else 'one tag'}, unit {dm.unit}):")
-    print(format_table(model.test_results, model.test_counts, dm.unit))
+    print(format_table(metrics, model.test_names, model.test_counts, dm.unit))
+    if "test/rmse_G" in metrics:
+        print("RMSE_G: against the survey-grade truth in frame G (xy: horizontal only); uncov.: fraction of "
+              f"test windows farther than {dm.coverage_radius:g} m from every training position")
     print(f"[uloc] metrics: {metrics_path}", flush=True)
     mlf = mlflow_logger(loggers)
+    plots = make_plots(out / "plots", model, dm, mlf)
     if mlf is not None:
         for path in (metrics_path, pred_path):
             if path is not None:
                 mlf.experiment.log_artifact(mlf.run_id, str(path))
+        for path in plots:
+            mlf.experiment.log_artifact(mlf.run_id, str(path), "plots")
         print(f"[uloc] MLflow run {mlf.run_id} in {mlf._tracking_uri} (experiment {mlf._experiment_name})")
     return metrics
 

@@ -13,3 +13,8 @@ progress_bar:
   refresh_rate: 20
 epoch_timer:
   _target_: uloc.callbacks.EpochTimer
+# the paper's schedule: lr (model.lr, 1e-3) halved every 20 epochs
+step_lr:
+  _target_: uloc.callbacks.StepLR
+  step_size: 20
+  gamma: 0.5

@@ -13,6 +13,8 @@ num_workers: 0
 # validation: the last val_fraction of every training sequence (no window crosses the cut);
 # sequences listed in `val` are added whole. Test sequences are never used for validation.
 val_fraction: 0.1
+# test positions farther than this (m) from every training position count as "uncovered"
+coverage_radius: 10.0
 # the paper's split. A named sequence that is absent is an error, except those in `optional`
 # (the paper's sequences our copy of MCD lacks: skipped with one log line); on_missing: skip
 # skips any absent sequence.

@@ -17,3 +17,5 @@ batch_size: 64
 eval_batch_size: 512
 num_workers: 0
 val_fraction: 0.1
+# test positions farther than this (m) from every training position count as "uncovered"
+coverage_radius: 10.0

@@ -1,0 +1,1 @@
+"""Evaluation beyond the paper's metric: frame-G scoring, coverage split, plots, seed aggregation."""
