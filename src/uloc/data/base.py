@@ -159,6 +159,13 @@ class UWBDataModule(L.LightningDataModule):
         #: seeds the training shuffle (set from the run's seed by the fit task)
         self.shuffle_seed = 0
 
+    def set_split(self, train, val, test) -> None:
+        """The sequence names of each role; test must not share any with train or val."""
+        self.names = {"train": list(train or []), "val": list(val or []), "test": list(test or [])}
+        overlap = set(self.names["test"]) & (set(self.names["train"]) | set(self.names["val"]))
+        if overlap:
+            raise ULocError(f"data.test shares sequences with train/val: {sorted(overlap)}")
+
     # -- to implement -------------------------------------------------------------------
     def load_sequences(self, role: str) -> list[Sequence]:
         """The sequences of ``role`` (``train``, ``val`` or ``test``) as configured."""

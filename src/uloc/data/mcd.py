@@ -61,10 +61,7 @@ class MCDDataModule(UWBDataModule):
         self.tags = tags
         self.on_missing = on_missing
         self.optional = set(optional or [])
-        self.names = {"train": list(train or []), "val": list(val or []), "test": list(test or [])}
-        overlap = set(self.names["test"]) & (set(self.names["train"]) | set(self.names["val"]))
-        if overlap:
-            raise ULocError(f"data.test shares sequences with train/val: {sorted(overlap)}")
+        self.set_split(train, val, test)
 
     def label_dir(self) -> Path:
         root = resolve_root(self.root, f"the MCD CSVs in {self.subdir}/{self.label_source}/")

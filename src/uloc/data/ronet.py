@@ -33,10 +33,7 @@ class RoNetDataModule(UWBDataModule):
         self.root = root
         self.subdir = subdir
         self.n_file_anchors = int(n_anchors)
-        self.names = {"train": list(train or []), "val": list(val or []), "test": list(test or [])}
-        overlap = set(self.names["test"]) & (set(self.names["train"]) | set(self.names["val"]))
-        if overlap:
-            raise ULocError(f"data.test shares files with train/val: {sorted(overlap)}")
+        self.set_split(train, val, test)
 
     def load_sequences(self, role: str) -> list[Sequence]:
         names = self.names[role]
