@@ -21,6 +21,8 @@ from uloc.errors import ULocError
 VERBS = {
     "fit": ("uloc.tasks.fit", "fit", "train a model, then test its best checkpoint"),
     "test": ("uloc.tasks.test", "test", "score a checkpoint: test ckpt_path=<file.ckpt>"),
+    "baseline": ("uloc.tasks.baseline", "baseline",
+                 "classical baseline: baseline method=go|multilateration anchors=surveyed|calibrated"),
     "aggregate": ("uloc.tasks.aggregate", "aggregate_task",
                   "mean ± std over seeds from the MLflow store: aggregate model_name=mamba data_name=mcd"),
     "report": ("uloc.tasks.aggregate", "report_task", "the results table from the MLflow store: report data_name=mcd"),

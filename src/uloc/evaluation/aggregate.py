@@ -30,16 +30,20 @@ SWEEP_ENV = "ULOC_SWEEP_ID"
 
 def find_runs(client: mlflow.MlflowClient, experiment: str, filters: dict[str, str | None],
               seeds: list[int] | None = None) -> list:
-    """FINISHED ``fit`` runs matching the tag filters; per group and seed, the latest run."""
+    """FINISHED ``fit`` and ``baseline`` runs matching the tag filters; per group and seed, the
+    latest run."""
     exp = client.get_experiment_by_name(experiment)
     if exp is None:
         return []
-    clauses = ["tags.task = 'fit'", "attributes.status = 'FINISHED'"]
-    for key, value in filters.items():
-        if value is not None:
-            clauses.append(f"tags.{key} = '{value}'")
-    runs = client.search_runs([exp.experiment_id], " and ".join(clauses), run_view_type=ViewType.ACTIVE_ONLY,
-                              order_by=["attributes.start_time DESC"], max_results=5000)
+    runs = []
+    for task in ("fit", "baseline"):  # learned models and classical baselines side by side
+        clauses = [f"tags.task = '{task}'", "attributes.status = 'FINISHED'"]
+        for key, value in filters.items():
+            if value is not None:
+                clauses.append(f"tags.{key} = '{value}'")
+        runs += client.search_runs([exp.experiment_id], " and ".join(clauses), run_view_type=ViewType.ACTIVE_ONLY,
+                                   order_by=["attributes.start_time DESC"], max_results=5000)
+    runs.sort(key=lambda r: r.info.start_time, reverse=True)
     latest = {}
     for run in runs:
         key = (*(run.data.tags.get(t, "") for t in GROUP_TAGS), run.data.tags.get("seed", ""))

@@ -1,0 +1,1 @@
+"""Classical baselines: multilateration, range-only graph optimization (GO), anchor calibration."""

@@ -1,0 +1,97 @@
+"""Per-step robust multilateration (vectorized Gauss-Newton with Huber IRLS weights).
+
+Rule for steps with few anchors (per tag): with >= 4 anchors heard, solve x, y, z; with 2 or 3,
+solve x, y with z from the previous solved step (the anchors of a large flat site constrain z
+poorly anyway; with 2 anchors the two mirror solutions are told apart by starting from the
+previous step's position); with fewer than 2, hold the previous estimate (the first steps before
+any solve take the first solution). Ranges follow d = scale * |p - anchor| + offset (scale 1, offset 0 for
+surveyed anchors).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def huber_weights(r: np.ndarray, delta: float) -> np.ndarray:
+    a = np.abs(r)
+    return np.where(a <= delta, 1.0, delta / np.maximum(a, 1e-12))
+
+
+def _gauss_newton(p, heard, dist, anchors, delta, iters, full):
+    """Vectorized IRLS Gauss-Newton from starts p (T, 3); returns (p, robust cost (T,))."""
+    w0 = heard.astype(float)
+    n = heard.sum(1)
+    for _ in range(iters):
+        diff = p[:, None, :] - anchors[None]  # (T, A, 3)
+        norm = np.linalg.norm(diff, axis=-1) + 1e-9
+        r = np.where(heard, norm - dist, 0.0)
+        w = w0 * huber_weights(r, delta)
+        J = diff / norm[..., None]  # (T, A, 3)
+        JtW = J * w[..., None]
+        H = np.einsum("tai,taj->tij", JtW, J)
+        g = np.einsum("tai,ta->ti", JtW, r)
+        # 2- and 3-anchor steps: x, y only (z row/col replaced by identity)
+        H[~full, 2, :] = 0.0
+        H[~full, :, 2] = 0.0
+        H[~full, 2, 2] = 1.0
+        g[~full, 2] = 0.0
+        H += 1e-6 * np.eye(3)
+        step = np.linalg.solve(H, g[..., None])[..., 0]
+        step[n < 2] = 0.0
+        p = p - step
+        if np.abs(step).max(initial=0.0) < 1e-4:
+            break
+    r = np.where(heard, np.linalg.norm(p[:, None, :] - anchors[None], axis=-1) - dist, 0.0)
+    a = np.abs(r)
+    cost = np.where(heard, np.where(a <= delta, 0.5 * r**2, delta * (a - 0.5 * delta)), 0.0).sum(1)
+    return p, cost
+
+
+def multilaterate(ranges: np.ndarray, anchors: np.ndarray, scale: np.ndarray | None = None,
+                  offset: np.ndarray | None = None, delta: float = 1.0, iters: int = 25,
+                  z0: float = 0.0, passes: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """Positions (T, 3) of one tag from ranges (T, A) (0 = none) to anchors (A, 3).
+
+    A first pass starts every step at its heard anchors' centroid; later passes restart each step
+    from the previous step's solution and keep whichever has the lower robust cost (this removes
+    most mirror solutions of 2- and 3-anchor steps). Returns (positions, solved mask (T,)); unsolved
+    steps are filled by the rule above."""
+    T, A = ranges.shape
+    scale = np.ones(A) if scale is None else np.asarray(scale, float)
+    offset = np.zeros(A) if offset is None else np.asarray(offset, float)
+    heard = ranges > 0
+    n = heard.sum(1)
+    dist = np.where(heard, (ranges - offset) / scale, 0.0)  # distances implied by the ranging model
+    w0 = heard.astype(float)
+    p = (w0 @ anchors) / np.maximum(w0.sum(1, keepdims=True), 1)
+    p[:, 2] = z0
+    full = n >= 4
+    solved = n >= 2
+    p, cost = _gauss_newton(p, heard, dist, anchors, delta, iters, full)
+    for _ in range(passes - 1):
+        prev = _hold(p, solved)
+        start = np.vstack([prev[:1], prev[:-1]])
+        q, qcost = _gauss_newton(start, heard, dist, anchors, delta, iters, full)
+        better = qcost < cost - 1e-9
+        p[better], cost[better] = q[better], qcost[better]
+    out = _hold(p, solved, full)
+    return out, solved
+
+
+def _hold(p: np.ndarray, solved: np.ndarray, full: np.ndarray | None = None) -> np.ndarray:
+    """Unsolved steps take the previous solved step's position (leading ones the first); with
+    ``full``, 2- and 3-anchor steps take z from the previous solved step."""
+    out = p.copy()
+    last = None
+    for t in range(len(p)):  # a loop over steps, cheap (T ~ 10^4)
+        if solved[t]:
+            if full is not None and not full[t] and last is not None:
+                out[t, 2] = last[2]
+            last = out[t].copy()
+        elif last is not None:
+            out[t] = last
+    first = np.flatnonzero(solved)
+    if len(first):
+        out[: first[0]] = out[first[0]]
+    return out

@@ -1,0 +1,37 @@
+# python -m uloc baseline method=go|multilateration anchors=surveyed|calibrated data=mcd
+defaults:
+  - _self_
+  - paths: default
+  - data: mcd
+  - logger: mlflow
+
+task_name: baseline
+seed: 0
+experiment_name: uloc
+method: go            # go (graph optimization) | multilateration (per step)
+anchors: surveyed     # surveyed (site.yaml, frame G) | calibrated (from the training labels)
+# anchors=calibrated: robust fit of each anchor's position and ranging model d = scale*|p - a| + offset
+calibration:
+  fit_scale: true     # false: scale fixed to 1 (fewer degenerate fits when an anchor is seen from one side)
+  f_scale: 0.5        # Huber threshold, m
+# uloc.baselines.go.GOConfig
+go:
+  sigma_range: 0.3    # m
+  sigma_acc: 2.0      # m/s^2 (constant-velocity prior)
+  lever: 0.80         # m between the tags (null: no lever factor)
+  sigma_lever: 0.05
+  loss: huber         # huber | cauchy (range factors only) | linear (plain least squares)
+  f_scale: 2.0        # robust threshold, in sigmas of the range noise
+  irls_iters: 4
+  window: 400         # steps per sliding-window solve
+  overlap: 50
+  max_nfev: 20
+
+hydra:
+  run:
+    dir: outputs/${task_name}/${now:%Y-%m-%d_%H-%M-%S}_${method}_${anchors}_${data.name}
+  sweep:
+    dir: multirun/${task_name}/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}
+  job:
+    chdir: false

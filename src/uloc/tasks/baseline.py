@@ -1,0 +1,129 @@
+"""``baseline``: the classical baselines scored like the learned models.
+
+    python -m uloc baseline method=go data=mcd [anchors=surveyed|calibrated]
+    python -m uloc baseline method=multilateration data=mcd
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import fields
+from types import SimpleNamespace
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from uloc.baselines.calibration import calibrate_anchors
+from uloc.baselines.geometry import multilaterate
+from uloc.baselines.go import GOConfig, graph_optimize
+from uloc.errors import ULocError
+from uloc.metrics import GroupedRMSE
+from uloc.models.module import metric_key
+from uloc.tasks import common
+
+log = logging.getLogger("uloc")
+METHODS = ("go", "multilateration")
+ANCHORS = ("surveyed", "calibrated")
+
+
+def _estimate(method, seq_t, ranges, anchors, scale, offset, go_cfg, desc):
+    """Tag positions (T, tags, 3) in the anchors' frame."""
+    init = np.stack([multilaterate(ranges[:, k], anchors, scale, offset)[0] for k in range(ranges.shape[1])], axis=1)
+    if method == "multilateration":
+        return init
+    bar = tqdm(total=None, desc=desc, unit="window", leave=False)
+
+    def progress(i, n):
+        bar.total = n
+        bar.update(1)
+
+    try:
+        return graph_optimize(seq_t, ranges, anchors, init, scale, offset, go_cfg, progress)
+    finally:
+        bar.close()
+
+
+def baseline(cfg):
+    common.quiet_known_warnings()
+    method, which = str(cfg.method), str(cfg.anchors)
+    if method not in METHODS:
+        raise ULocError(f"method={method}: choose from {', '.join(METHODS)}")
+    if which not in ANCHORS:
+        raise ULocError(f"anchors={which}: choose from {', '.join(ANCHORS)}")
+    dm = common.build_datamodule(cfg.data)
+    if not hasattr(dm, "site"):
+        raise ULocError(f"data={dm.name}: the baselines need a site file with anchors (MCD-layout data)")
+    dm.set_scaler({"x_min": np.zeros(1), "x_span": np.ones(1), "y_min": np.zeros(1), "y_span": np.ones(1)})
+    dm.setup("test")
+    site = dm.site()
+    if site is None:
+        raise ULocError(f"data={dm.name}: no site.yaml next to the label folders of {dm.root}")
+    go_cfg = GOConfig(**{f.name: cfg.go[f.name] for f in fields(GOConfig) if f.name in cfg.go})
+    label_in_l = getattr(dm, "label_source", "gndtruth") == "slamprior"
+    extra: dict[str, float] = {}
+    if which == "surveyed":
+        anchors, scale, offset = site.anchors, None, None  # frame G
+        to_label = (lambda p: (p - site.T_G_L[:3, 3]) @ site.T_G_L[:3, :3]) if label_in_l else (lambda p: p)
+    else:
+        train = dm.load_sequences("train")
+        if not train:
+            raise ULocError("anchors=calibrated needs training sequences (data.train)")
+        pos = np.concatenate([s.pos[:, list(dm.tag_index)] for s in train])
+        rng = np.concatenate([s.ranges[:, list(dm.tag_index)] for s in train])
+        cal = calibrate_anchors(pos, rng, f_scale=float(cfg.calibration.f_scale),
+                                fit_scale=bool(cfg.calibration.fit_scale))
+        anchors, scale, offset = cal.anchors, cal.scale, cal.offset  # the labels' frame
+        to_label = lambda p: p  # noqa: E731
+        in_g = site.to_g(cal.anchors) if label_in_l else cal.anchors
+        err = np.linalg.norm(in_g - site.anchors, axis=1)
+        print("[uloc] calibrated anchors (error to the surveyed positions, frame G):")
+        print(f"{'anchor':>6} {'ranges':>8} {'error m':>8} {'scale':>7} {'offset m':>9} {'rms m':>7}")
+        for a in range(len(err)):
+            print(f"{a:>6} {cal.n_ranges[a]:>8} {err[a]:>8.2f} {cal.scale[a]:>7.3f} {cal.offset[a]:>9.2f} {cal.rms_residual[a]:>7.2f}")
+            if np.isfinite(err[a]):
+                extra[f"calib/anchor_error/{a}"] = float(err[a])
+        if np.isfinite(err).any():
+            extra["calib/anchor_error_median"] = float(np.nanmedian(err))
+        if np.isnan(anchors).any():
+            bad = [str(a) for a in np.flatnonzero(np.isnan(anchors[:, 0]))]
+            raise ULocError(f"anchors=calibrated: anchors {', '.join(bad)} have too few training ranges to calibrate")
+
+    split = dm.splits["test"]
+    seqs = {s.name: s for s in dm.load_sequences("test")}
+    ends = split.starts + dm.seq_len - 1
+    pred = np.zeros((len(split.t), dm.num_tags * 3))
+    t0 = time.perf_counter()
+    for i, name in enumerate(split.names):
+        seq = seqs[name]
+        est = _estimate(method, seq.t, seq.ranges[:, list(dm.tag_index)], anchors, scale, offset, go_cfg, name)
+        rows = split.row_seq == i
+        pred[rows] = to_label(est).reshape(len(seq), -1)
+    elapsed = time.perf_counter() - t0
+    print(f"[uloc] {method} ({which} anchors): {elapsed:.1f} s for {len(split.t):,} steps", flush=True)
+
+    predictions = {"seq": split.seq_ids, "end": ends, "pred": pred[ends], "target": split.y[ends]}
+    metric = GroupedRMSE(len(split.names))
+    mid = lambda a: torch.from_numpy(dm.midpoints(a))  # noqa: E731
+    metric.update(mid(predictions["pred"]), mid(predictions["target"]), torch.from_numpy(split.seq_ids))
+    out = metric.compute()
+    results = {metric_key("test", dm.unit): float(out["overall"])}
+    for name, value, count in zip(split.names, out["per_group"], out["count"], strict=True):
+        if count > 0:
+            results[metric_key("test", dm.unit, name)] = float(value)
+    runner = SimpleNamespace(test_results=results, test_predictions=predictions, test_names=list(split.names),
+                             test_counts={n: int(c) for n, c in zip(split.names, out["count"], strict=True)},
+                             hparams={"name": method})
+    tags = common.run_tags(cfg, dm, method)
+    tags["anchors"] = which
+    loggers = common.build_loggers(cfg, tags)
+    with common.run_state(cfg, loggers):
+        common.log_params(loggers, cfg)
+        extra["baseline/seconds"] = elapsed
+        for lg in loggers:
+            lg.log_metrics({**results, **extra})
+        metrics = common.finish_test(cfg, runner, dm, loggers, extra)
+        for lg in loggers:
+            lg.finalize("success")
+    return metrics, {"datamodule": dm, "predictions": predictions}

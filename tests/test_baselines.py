@@ -1,0 +1,91 @@
+"""Classical baselines on simulated data with known anchors."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import mlflow
+import numpy as np
+import pytest
+from conftest import compose_cfg
+
+from uloc.baselines.calibration import calibrate_anchors
+from uloc.baselines.geometry import multilaterate
+from uloc.baselines.go import GOConfig, graph_optimize
+from uloc.data.sim import SimConfig, sim_anchors, sim_sequence
+
+
+def simulate(nlos=0.0, rows=800, seed=0):
+    cfg = SimConfig(nlos_prob=nlos)
+    rng = np.random.default_rng(seed)
+    anchors = sim_anchors(cfg, rng)
+    truth, _ = sim_sequence(cfg, anchors, rows, rng)
+    t = truth[:, 0]
+    pos = truth[:, 1:7].reshape(-1, 2, 3)
+    ranges = truth[:, 7:].reshape(-1, 2, cfg.n_anchors, 3)[..., 0]
+    return cfg, anchors, t, pos, ranges
+
+
+def rmse_mid(est, pos):
+    return float(np.sqrt(np.mean(np.sum((est.mean(1) - pos.mean(1)) ** 2, axis=1))))
+
+
+def test_go_recovers_trajectory_within_noise():
+    cfg, anchors, t, pos, ranges = simulate()
+    init = np.stack([multilaterate(ranges[:, k], anchors)[0] for k in range(2)], 1)
+    est = graph_optimize(t, ranges, anchors, init)
+    err = rmse_mid(est, pos)
+    assert err < 3 * cfg.noise_std, err  # range noise 0.10 m
+    assert err < rmse_mid(init, pos)  # the motion prior and lever help
+    lever = np.linalg.norm(est[:, 0] - est[:, 1], axis=1)
+    assert abs(np.median(lever) - 0.8) < 0.05
+
+
+def test_robust_loss_beats_least_squares_with_nlos():
+    _, anchors, t, pos, ranges = simulate(nlos=0.25, seed=1)
+    init = np.stack([multilaterate(ranges[:, k], anchors)[0] for k in range(2)], 1)
+    robust = rmse_mid(graph_optimize(t, ranges, anchors, init, cfg=GOConfig(loss="huber")), pos)
+    plain = rmse_mid(graph_optimize(t, ranges, anchors, init, cfg=GOConfig(loss="linear")), pos)
+    assert robust < 0.7 * plain, (robust, plain)
+
+
+def test_multilateration_few_anchor_rule():
+    anchors = np.array([[0.0, 0, 5], [50, 0, 5], [0, 50, 5], [50, 50, 8]])
+    p = np.array([20.0, 10.0, 0.5])
+    d = np.linalg.norm(anchors - p, axis=1)
+    ranges = np.array([d, [d[0], d[1], d[2], 0], [d[0], d[1], 0, 0], [d[0], 0, 0, 0]])  # 4, 3, 2, 1 heard
+    est, solved = multilaterate(ranges, anchors, z0=0.5)
+    assert solved.tolist() == [True, True, True, False]
+    np.testing.assert_allclose(est[0], p, atol=1e-3)
+    np.testing.assert_allclose(est[1, :2], p[:2], atol=1e-2)  # x, y solved, z from the previous step
+    np.testing.assert_allclose(est[2, :2], p[:2], atol=1e-2)  # 2 anchors: the branch near the previous step
+    np.testing.assert_allclose(est[3], est[2])  # held
+
+
+def test_calibration_recovers_anchors():
+    cfg, anchors, t, pos, ranges = simulate(rows=3000, seed=2)
+    scaled = np.where(ranges > 0, 1.01 * ranges + 0.3, 0.0)  # a ranging model to recover
+    cal = calibrate_anchors(pos, scaled)
+    err = np.linalg.norm(cal.anchors - anchors, axis=1)
+    ok = cal.n_ranges > 500  # anchors the drive hears often enough
+    assert ok.sum() >= 5
+    assert np.median(err[ok]) < 0.5, err
+    assert np.allclose(cal.scale[ok], 1.01, atol=0.02) and np.allclose(cal.offset[ok], 0.3, atol=0.5)
+
+
+@pytest.mark.slow
+def test_baseline_cli_writes_metrics_and_mlflow(tmp_path):
+    from uloc.tasks.baseline import baseline
+
+    cfg = compose_cfg(tmp_path, ["data=sim", "data.n_train=2", "data.train_rows=400", "data.test_rows=300",
+                                 "method=go", "anchors=calibrated"], config_name="baseline")
+    metrics, _ = baseline(cfg)
+    out = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert {"test/rmse", "test/rmse/sim_test_0", "test/rmse/sim_test_1", "test/rmse_G"} <= set(out)
+    assert out["test/rmse_G_xy"] < 1.0  # metres, on a 120 m x 80 m site
+    assert "calib/anchor_error_median" in out
+    mlflow.set_tracking_uri(os.environ["MLFLOW_TRACKING_URI"])
+    run = mlflow.search_runs(experiment_names=["uloc"], output_format="list")[0]
+    assert run.data.tags["model"] == "go" and run.data.tags["task"] == "baseline" and run.info.status == "FINISHED"
+    assert run.data.metrics["test/rmse"] == pytest.approx(out["test/rmse"])
