@@ -56,11 +56,11 @@ def test_multilateration_few_anchor_rule():
     d = np.linalg.norm(anchors - p, axis=1)
     ranges = np.array([d, [d[0], d[1], d[2], 0], [d[0], d[1], 0, 0], [d[0], 0, 0, 0]])  # 4, 3, 2, 1 heard
     est, solved = multilaterate(ranges, anchors, z0=0.5)
-    assert solved.tolist() == [True, True, True, False]
+    assert solved.tolist() == [True, True, False, False]
     np.testing.assert_allclose(est[0], p, atol=1e-3)
     np.testing.assert_allclose(est[1, :2], p[:2], atol=1e-2)  # x, y solved, z from the previous step
-    np.testing.assert_allclose(est[2, :2], p[:2], atol=1e-2)  # 2 anchors: the branch near the previous step
-    np.testing.assert_allclose(est[3], est[2])  # held
+    np.testing.assert_allclose(est[2], est[1])  # 2 anchors: held
+    np.testing.assert_allclose(est[3], est[1])  # 1 anchor: held
 
 
 def test_calibration_recovers_anchors():

@@ -23,6 +23,8 @@ VERBS = {
     "test": ("uloc.tasks.test", "test", "score a checkpoint: test ckpt_path=<file.ckpt>"),
     "baseline": ("uloc.tasks.baseline", "baseline",
                  "classical baseline: baseline method=go|multilateration anchors=surveyed|calibrated"),
+    "check-data": ("uloc.tasks.check_data", "check_data",
+                   "data quality report: range consistency, anchor ID swaps, coverage, visibility"),
     "aggregate": ("uloc.tasks.aggregate", "aggregate_task",
                   "mean ± std over seeds from the MLflow store: aggregate model_name=mamba data_name=mcd"),
     "report": ("uloc.tasks.aggregate", "report_task", "the results table from the MLflow store: report data_name=mcd"),

@@ -1,10 +1,10 @@
 """Per-step robust multilateration (vectorized Gauss-Newton with Huber IRLS weights).
 
-Rule for steps with few anchors (per tag): with >= 4 anchors heard, solve x, y, z; with 2 or 3,
-solve x, y with z from the previous solved step (the anchors of a large flat site constrain z
-poorly anyway; with 2 anchors the two mirror solutions are told apart by starting from the
-previous step's position); with fewer than 2, hold the previous estimate (the first steps before
-any solve take the first solution). Ranges follow d = scale * |p - anchor| + offset (scale 1, offset 0 for
+Rule for steps with few anchors (per tag): with >= 4 anchors heard, solve x, y, z; with 3, solve
+x, y with z from the previous solved step (the anchors of a large flat site constrain z poorly
+anyway); with fewer than 3, hold the previous estimate (the first steps before any solve take
+the first solution). Solving 2-anchor steps too (x, y, branch chosen by the previous step) was
+measured worse on MCD with GO (ntu_day_02 14.9 m against 7.7 m), so they are held. Ranges follow d = scale * |p - anchor| + offset (scale 1, offset 0 for
 surveyed anchors).
 """
 
@@ -31,14 +31,14 @@ def _gauss_newton(p, heard, dist, anchors, delta, iters, full):
         JtW = J * w[..., None]
         H = np.einsum("tai,taj->tij", JtW, J)
         g = np.einsum("tai,ta->ti", JtW, r)
-        # 2- and 3-anchor steps: x, y only (z row/col replaced by identity)
+        # 3-anchor steps: x, y only (z row/col replaced by identity)
         H[~full, 2, :] = 0.0
         H[~full, :, 2] = 0.0
         H[~full, 2, 2] = 1.0
         g[~full, 2] = 0.0
         H += 1e-6 * np.eye(3)
         step = np.linalg.solve(H, g[..., None])[..., 0]
-        step[n < 2] = 0.0
+        step[n < 3] = 0.0
         p = p - step
         if np.abs(step).max(initial=0.0) < 1e-4:
             break
@@ -55,7 +55,7 @@ def multilaterate(ranges: np.ndarray, anchors: np.ndarray, scale: np.ndarray | N
 
     A first pass starts every step at its heard anchors' centroid; later passes restart each step
     from the previous step's solution and keep whichever has the lower robust cost (this removes
-    most mirror solutions of 2- and 3-anchor steps). Returns (positions, solved mask (T,)); unsolved
+    most mirror solutions of 3-anchor steps). Returns (positions, solved mask (T,)); unsolved
     steps are filled by the rule above."""
     T, A = ranges.shape
     scale = np.ones(A) if scale is None else np.asarray(scale, float)
@@ -67,7 +67,7 @@ def multilaterate(ranges: np.ndarray, anchors: np.ndarray, scale: np.ndarray | N
     p = (w0 @ anchors) / np.maximum(w0.sum(1, keepdims=True), 1)
     p[:, 2] = z0
     full = n >= 4
-    solved = n >= 2
+    solved = n >= 3
     p, cost = _gauss_newton(p, heard, dist, anchors, delta, iters, full)
     for _ in range(passes - 1):
         prev = _hold(p, solved)
@@ -81,7 +81,7 @@ def multilaterate(ranges: np.ndarray, anchors: np.ndarray, scale: np.ndarray | N
 
 def _hold(p: np.ndarray, solved: np.ndarray, full: np.ndarray | None = None) -> np.ndarray:
     """Unsolved steps take the previous solved step's position (leading ones the first); with
-    ``full``, 2- and 3-anchor steps take z from the previous solved step."""
+    ``full``, 3-anchor steps take z from the previous solved step."""
     out = p.copy()
     last = None
     for t in range(len(p)):  # a loop over steps, cheap (T ~ 10^4)

@@ -50,12 +50,16 @@ def frame_g_scores(names: list[str], seq: np.ndarray, t: np.ndarray, pred: np.nd
     return out
 
 
+def distance_to_training(train_positions: np.ndarray, query: np.ndarray) -> np.ndarray:
+    """Distance (m) from each query position to the nearest training position."""
+    return cKDTree(train_positions).query(query, k=1)[0]
+
+
 def coverage_scores(names: list[str], seq: np.ndarray, pred_mid: np.ndarray, label_mid: np.ndarray,
                     train_positions: np.ndarray, radius: float, scale: float = 1.0) -> dict[str, float]:
     """RMSE for test windows whose labelled position is within ``radius`` of some training
     position (covered) and beyond it (uncovered), per sequence and overall, with the fractions."""
-    tree = cKDTree(train_positions)
-    dist, _ = tree.query(label_mid, k=1)
+    dist = distance_to_training(train_positions, label_mid)
     err = (pred_mid - label_mid) * scale
     far = dist > radius
     out: dict[str, float] = {}
