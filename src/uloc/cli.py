@@ -25,6 +25,8 @@ VERBS = {
                  "classical baseline: baseline method=go|multilateration anchors=surveyed|calibrated"),
     "check-data": ("uloc.tasks.check_data", "check_data",
                    "data quality report: range consistency, anchor ID swaps, coverage, visibility"),
+    "ingest": ("uloc.tasks.ingest", "ingest_task",
+               "ROS bags -> packed CSV: ingest bag=<file|folder> poses=<pose file> out=<csv>"),
     "aggregate": ("uloc.tasks.aggregate", "aggregate_task",
                   "mean ± std over seeds from the MLflow store: aggregate model_name=mamba data_name=mcd"),
     "report": ("uloc.tasks.aggregate", "report_task", "the results table from the MLflow store: report data_name=mcd"),
