@@ -183,7 +183,7 @@ def test_cli_ingest(tmp_path):
     import sys
 
     t0 = 1700000000.0
-    bag = write_bag(tmp_path / "a.bag", [(t0 + 0.05 * i, i % 2, [(1, 4, 10.0 + i, -80, -80)]) for i in range(40)])
+    write_bag(tmp_path / "a.bag", [(t0 + 0.05 * i, i % 2, [(1, 4, 10.0 + i, -80, -80)]) for i in range(40)])  # read through the folder
     poses = write_poses(tmp_path / "p.csv", np.array([t0 - 1, t0 + 20]), np.zeros((2, 3)),
                         np.array([[0, 0, 0, 1.0]] * 2))
     env = {k: v for k, v in os.environ.items() if k != "ULOC_DEBUG"}
