@@ -97,6 +97,10 @@ class MCDDataModule(UWBDataModule):
         path = resolve_root(self.root, "the site file") / self.subdir / "site.yaml"
         return load_site(path) if path.is_file() else None
 
+    def label_to_g(self, site):
+        """The map from this data's label frame into G: ``T_G_L`` for slamprior, identity else."""
+        return site.to_g if self.label_source == "slamprior" else (lambda p: p)
+
     def truth(self, names: list[str]) -> dict:
         """{name: (t, tag positions (T, num_tags, 3) in G)} from the gndtruth files present."""
         folder = resolve_root(self.root, "gndtruth") / self.subdir / "gndtruth"
@@ -118,7 +122,7 @@ class MCDDataModule(UWBDataModule):
         if site is None:
             return out
         split = self.splits["test"]
-        to_g = site.to_g if self.label_source == "slamprior" else (lambda p: p)
+        to_g = self.label_to_g(site)
         pred = predictions["pred"].reshape(len(predictions["pred"]), self.num_tags, 3)
         out.update(frame_g_scores(split.names, predictions["seq"], split.t[predictions["end"]], pred,
                                   self.truth(split.names), to_g, scale))

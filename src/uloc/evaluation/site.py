@@ -22,6 +22,10 @@ class Site:
         """(..., 3) points in frame L -> frame G."""
         return points_l @ self.T_G_L[:3, :3].T + self.T_G_L[:3, 3]
 
+    def to_l(self, points_g: np.ndarray) -> np.ndarray:
+        """(..., 3) points in frame G -> frame L (the inverse of ``to_g``)."""
+        return (points_g - self.T_G_L[:3, 3]) @ self.T_G_L[:3, :3]
+
 
 def load_site(path: str | Path) -> Site:
     path = Path(path)

@@ -25,6 +25,17 @@ def metric_key(stage: str, unit: str, sequence: str | None = None) -> str:
     return key if sequence is None else f"{key}/{sequence}"
 
 
+def rmse_results(out: dict, names: list[str], unit: str) -> tuple[dict[str, float], dict[str, int]]:
+    """``GroupedRMSE.compute()`` (metres) -> ({metric key: value in ``unit``}, {sequence: windows}),
+    overall and per sequence with windows: the keys that ``fit``, ``test`` and ``baseline`` write."""
+    scale = UNIT_SCALE[unit]
+    results = {metric_key("test", unit): float(out["overall"]) * scale}
+    for name, value, count in zip(names, out["per_group"], out["count"], strict=True):
+        if count > 0:
+            results[metric_key("test", unit, name)] = float(value) * scale
+    return results, {name: int(c) for name, c in zip(names, out["count"], strict=True)}
+
+
 class UWBLocalizer(L.LightningModule):
     """Trains ``net`` (B, S, input_dim) -> (B, S, output_dim) on scaled targets with MSE over all
     S steps; reports RMSE in ``unit`` on the last step of each window, of the tags' midpoint.
@@ -137,16 +148,10 @@ class UWBLocalizer(L.LightningModule):
                                 "pred": pred.detach().cpu(), "target": target.cpu()})
 
     def on_test_epoch_end(self):
-        unit, scale = self.hparams.unit, UNIT_SCALE[self.hparams.unit]
-        out = self.test_rmse.compute()
-        results = {metric_key("test", unit): float(out["overall"]) * scale}
-        for name, value, count in zip(self.test_names, out["per_group"], out["count"], strict=True):
-            if count > 0:
-                results[metric_key("test", unit, name)] = float(value) * scale
+        results, self.test_counts = rmse_results(self.test_rmse.compute(), self.test_names, self.hparams.unit)
         for key, value in results.items():
             self.log(key, value)
         self.test_results = results
-        self.test_counts = {name: int(c) for name, c in zip(self.test_names, out["count"], strict=True)}
         rows = self._test_rows
         self.test_predictions = {
             k: torch.cat([r[k] for r in rows]).numpy() for k in ("seq", "end", "pred", "target")

@@ -20,7 +20,7 @@ from uloc.baselines.geometry import multilaterate
 from uloc.baselines.go import GOConfig, graph_optimize
 from uloc.errors import ULocError
 from uloc.metrics import GroupedRMSE
-from uloc.models.module import metric_key
+from uloc.models.module import rmse_results
 from uloc.tasks import common
 
 log = logging.getLogger("uloc")
@@ -65,7 +65,7 @@ def baseline(cfg):
     extra: dict[str, float] = {}
     if which == "surveyed":
         anchors, scale, offset = site.anchors, None, None  # frame G
-        to_label = (lambda p: (p - site.T_G_L[:3, 3]) @ site.T_G_L[:3, :3]) if label_in_l else (lambda p: p)
+        to_label = site.to_l if label_in_l else (lambda p: p)
     else:
         train = dm.load_sequences("train")
         if not train:
@@ -76,7 +76,7 @@ def baseline(cfg):
                                 fit_scale=bool(cfg.calibration.fit_scale))
         anchors, scale, offset = cal.anchors, cal.scale, cal.offset  # the labels' frame
         to_label = lambda p: p  # noqa: E731
-        in_g = site.to_g(cal.anchors) if label_in_l else cal.anchors
+        in_g = dm.label_to_g(site)(cal.anchors)
         err = np.linalg.norm(in_g - site.anchors, axis=1)
         print("[uloc] calibrated anchors (error to the surveyed positions, frame G):")
         print(f"{'anchor':>6} {'ranges':>8} {'error m':>8} {'scale':>7} {'offset m':>9} {'rms m':>7}")
@@ -107,14 +107,9 @@ def baseline(cfg):
     metric = GroupedRMSE(len(split.names))
     mid = lambda a: torch.from_numpy(dm.midpoints(a))  # noqa: E731
     metric.update(mid(predictions["pred"]), mid(predictions["target"]), torch.from_numpy(split.seq_ids))
-    out = metric.compute()
-    results = {metric_key("test", dm.unit): float(out["overall"])}
-    for name, value, count in zip(split.names, out["per_group"], out["count"], strict=True):
-        if count > 0:
-            results[metric_key("test", dm.unit, name)] = float(value)
+    results, counts = rmse_results(metric.compute(), split.names, dm.unit)
     runner = SimpleNamespace(test_results=results, test_predictions=predictions, test_names=list(split.names),
-                             test_counts={n: int(c) for n, c in zip(split.names, out["count"], strict=True)},
-                             hparams={"name": method})
+                             test_counts=counts, hparams={"name": method})
     tags = common.run_tags(cfg, dm, method)
     tags["anchors"] = which
     loggers = common.build_loggers(cfg, tags)

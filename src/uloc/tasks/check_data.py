@@ -82,7 +82,7 @@ def check_data(cfg):
     site = dm.site() if hasattr(dm, "site") else None
     tags = list(dm.tag_index)
     label_in_l = getattr(dm, "label_source", "") == "slamprior"
-    to_g = site.to_g if (site is not None and label_in_l) else (lambda p: p)
+    to_g = dm.label_to_g(site) if site is not None else (lambda p: p)
     out = Path(str(cfg.paths.output_dir))
     out.mkdir(parents=True, exist_ok=True)
     lines = [f"# Data quality report: {dm.name}", ""]

@@ -19,7 +19,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from uloc.data.base import UWBDataModule
 from uloc.errors import ULocError
-from uloc.models.module import UWBLocalizer, count_parameters
+from uloc.models.module import UNIT_SCALE, UWBLocalizer, count_parameters
 from uloc.utils import check_option_types
 
 log = logging.getLogger("uloc")
@@ -266,11 +266,11 @@ def make_plots(out: Path, model: UWBLocalizer, dm: UWBDataModule, mlf) -> list[P
         return []
     try:
         out.mkdir(parents=True, exist_ok=True)
-        scale = 100.0 if dm.unit == "cm" else 1.0
+        scale = UNIT_SCALE[dm.unit]
         label_mid, pred_mid = dm.midpoints(pred["target"]), dm.midpoints(pred["pred"])
         err = np.linalg.norm(pred_mid - label_mid, axis=1) * scale
         site = dm.site() if hasattr(dm, "site") else None
-        to_g = site.to_g if site is not None and getattr(dm, "label_source", "") == "slamprior" else None
+        to_g = dm.label_to_g(site) if site is not None else None
         names = dm.splits["test"].names
         paths = plots.trajectory_plots(out, names, pred["seq"], label_mid, err, site, to_g, dm.unit)
         paths.append(plots.error_cdf(out, names, pred["seq"], err, dm.unit, str(model.hparams.get("name", ""))))
@@ -290,9 +290,9 @@ def finish_test(cfg, model: UWBLocalizer, dm: UWBDataModule, loggers, extra: dic
     """Print the table, write metrics.json and predictions.csv, log them to MLflow."""
     out = output_dir(cfg)
     metrics = dict(model.test_results)
-    if dm.unit == "m":
-        scores = dm.extra_scores(model.test_predictions, scale=1.0)
-        metrics.update(scores)
+    scores = dm.extra_scores(model.test_predictions, scale=UNIT_SCALE[dm.unit])
+    metrics.update(scores)
+    if scores:
         for lg in loggers:
             lg.log_metrics(scores)
     metrics.update(extra or {})
