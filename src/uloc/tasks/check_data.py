@@ -87,13 +87,21 @@ def check_data(cfg):
     out.mkdir(parents=True, exist_ok=True)
     lines = [f"# Data quality report: {dm.name}", ""]
 
+    # each label file is read once: the sequences loaded above, the others on first use
+    loaded = {s.path: s for s in every}
+
+    def load(path: Path):
+        if str(path) not in loaded:
+            loaded[str(path)] = read_mcd_csv(path)
+        return loaded[str(path)]
+
+    base = Path(str(dm.root)).expanduser().resolve() / dm.subdir if hasattr(dm, "subdir") else None
     # positions in G for the range checks: the survey-grade truth where the data has it
-    truth_dir = Path(str(dm.root)).expanduser().resolve() / dm.subdir / "gndtruth" if hasattr(dm, "subdir") else None
     pos_parts, range_parts, used_truth = [], [], 0
     for s in every:
-        gt = truth_dir / f"{s.name}_packed.csv" if truth_dir is not None else None
+        gt = base / "gndtruth" / f"{s.name}_packed.csv" if base is not None else None
         if gt is not None and gt.is_file():
-            g = read_mcd_csv(gt)
+            g = load(gt)
             pos_parts.append(g.pos[:, tags])
             range_parts.append(g.ranges[:, tags])
             used_truth += 1
@@ -132,13 +140,12 @@ def check_data(cfg):
 
     # 2. label frames
     frames = []
-    if hasattr(dm, "subdir") and site is not None:
-        folder = Path(str(dm.root)).expanduser().resolve() / dm.subdir
+    if base is not None and site is not None:
         for s in every:
-            sp, gt = folder / "slamprior" / f"{s.name}_packed.csv", folder / "gndtruth" / f"{s.name}_packed.csv"
+            sp, gt = base / "slamprior" / f"{s.name}_packed.csv", base / "gndtruth" / f"{s.name}_packed.csv"
             if not (sp.is_file() and gt.is_file()):
                 continue
-            a, b = read_mcd_csv(sp), read_mcd_csv(gt)
+            a, b = load(sp), load(gt)
             row = {"sequence": s.name}
             for label, p, r in (("slamprior as is (L)", a.pos, a.ranges), ("slamprior -> G (T_G_L)", site.to_g(a.pos), a.ranges),
                                 ("gndtruth (G)", b.pos, b.ranges)):
