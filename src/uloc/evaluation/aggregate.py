@@ -53,7 +53,7 @@ def find_runs(client: mlflow.MlflowClient, experiment: str, filters: dict[str, s
 
 
 def summarize(runs: list) -> pd.DataFrame:
-    """Long table: group tags, metric, mean, std (over seeds, ddof=1), n, seeds, run ids."""
+    """Long table: group tags, metric, mean, std (over seeds, ddof=1), n, seeds."""
     rows = []
     for run in runs:
         for metric, value in run.data.metrics.items():
@@ -115,8 +115,11 @@ def log_parent(client: mlflow.MlflowClient, experiment: str, runs: list, summary
     parent = client.create_run(exp.experiment_id, run_name=name, tags={**tags, "task": "aggregate",
                                "seeds": ",".join(sorted({r.data.tags.get("seed", "") for r in runs}))})
     pid = parent.info.run_id
+    # one group: plain metric names; several: prefixed by the group (model-labels-tags), so two
+    # groups of the same model (e.g. slamprior and gndtruth labels) do not write the same key
+    several = summary[list(GROUP_TAGS)].drop_duplicates().shape[0] > 1
     for _, row in summary.iterrows():
-        prefix = "" if summary[list(GROUP_TAGS)].drop_duplicates().shape[0] == 1 else f"{row['model']}/"
+        prefix = f"{row['model']}-{row['label_source']}-{row['tags']}/" if several else ""
         client.log_metric(pid, f"{prefix}{row['metric']}/mean", float(row["mean"]))
         if row["n"] > 1:
             client.log_metric(pid, f"{prefix}{row['metric']}/std", float(row["std"]))
