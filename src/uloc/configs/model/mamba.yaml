@@ -11,7 +11,7 @@ net:
   dt_rank: auto           # ceil(d_model / 16)
   seq_len: ${data.seq_len}
   pos_embedding: learned  # learned (the paper) | none (exact streaming at any length)
-  scan: fast              # fast (hand-written backward) | ref (plain loop, autograd)
+  scan: fast              # fast (hand-written backward) | compiled (its kernels torch.compiled on their own) | ref (plain loop, autograd)
 lr: 1.0e-3
 weight_decay: 0.0         # A_log and D never get weight decay
 # torch.compile the network (inductor fuses the scan loops into C++ kernels on CPU, Triton on

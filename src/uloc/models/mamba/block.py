@@ -32,7 +32,7 @@ class MambaConfig:
     rms_norm_eps: float = 1e-5
     bias: bool = False
     conv_bias: bool = True
-    scan: str = "fast"  # fast | ref (see uloc.models.mamba.scan)
+    scan: str = "fast"  # fast | compiled | ref (see uloc.models.mamba.scan.SCANS)
 
     def __post_init__(self):
         self.d_inner = self.expand * self.d_model
