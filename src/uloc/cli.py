@@ -23,6 +23,10 @@ VERBS = {
     "test": ("uloc.tasks.test", "test", "score a checkpoint: test ckpt_path=<file.ckpt>"),
     "baseline": ("uloc.tasks.baseline", "baseline",
                  "classical baseline: baseline method=go|multilateration anchors=surveyed|calibrated"),
+    "predict": ("uloc.tasks.predict", "predict",
+                "a checkpoint on a packed CSV: predict ckpt_path=<file.ckpt> input=<csv> [--stream]"),
+    "export": ("uloc.tasks.export", "export",
+               "TorchScript export of a checkpoint: export ckpt_path=<file.ckpt> out=<model.pt>"),
     "check-data": ("uloc.tasks.check_data", "check_data",
                    "data quality report: range consistency, anchor ID swaps, coverage, visibility"),
     "ingest": ("uloc.tasks.ingest", "ingest_task",
@@ -55,6 +59,7 @@ def usage() -> str:
     lines += ["", "config groups (group=option):"]
     for group in GROUPS:
         lines.append(f"  {group:<11} {', '.join(group_options(group))}")
+    lines.append(f"  {'hydra/launcher':<11} basic, joblib, slurm (how a multirun's jobs run)")
     lines += [
         "",
         "examples:",
@@ -63,6 +68,8 @@ def usage() -> str:
         "  python -m uloc fit -m model=gru,lstm seed=0,1,2",
         "  python -m uloc test ckpt_path=outputs/fit/<run>/checkpoints/last.ckpt",
         "  python -m uloc fit -m experiment=paper_mcd model=mamba seed=0,1,2,3,4   # + seed average",
+        "  python -m uloc fit -m hydra/launcher=joblib seed=0,1,2,3,4             # seeds in parallel",
+        "  python -m uloc fit trainer=ddp trainer.devices=4                       # DDP, 4 devices",
         "  python -m uloc report data_name=mcd",
         "  python -m uloc fit --cfg job        # print the composed config",
         "",
@@ -106,17 +113,30 @@ def _run_task(module: str, func: str, cfg: DictConfig):
         fail(str(exc))
 
 
+#: the verb of this process tree, for processes that re-run the command line without it
+VERB_ENV = "ULOC_CLI_VERB"
+
+
 def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] not in VERBS and os.environ.get(VERB_ENV) in VERBS and "LOCAL_RANK" in os.environ:
+        # a DDP worker started by Lightning: it re-runs ``python -m uloc`` with sys.argv, from
+        # which the verb was removed for Hydra (see below), plus its own hydra.run.dir overrides
+        argv = [os.environ[VERB_ENV], *argv]
     if not argv or argv[0] in ("-h", "--help", "help"):
         print(usage())
         return
     verb, rest = argv[0], argv[1:]
     if verb not in VERBS:
         fail(f"unknown verb {verb!r} (choose from: {', '.join(VERBS)}); see python -m uloc --help", 2)
+    if verb == "predict":  # the documented flag, as the Hydra override it stands for
+        rest = ["stream=true" if a == "--stream" else a for a in rest]
     check_group_choices(rest)
     module, func, _ = VERBS[verb]
-    sys.argv = [f"uloc {verb}", *rest]
+    # Hydra parses sys.argv[1:] as overrides: drop the verb, keep the program (Lightning's DDP
+    # launcher re-runs sys.argv[0]) and tell re-run processes the verb through the environment
+    sys.argv = [sys.argv[0] if sys.argv else "uloc", *rest]
+    os.environ[VERB_ENV] = verb
 
     @hydra.main(version_base="1.3", config_path="configs", config_name=verb)
     def _entry(cfg: DictConfig):
@@ -126,6 +146,10 @@ def main(argv: list[str] | None = None) -> None:
     os.environ.setdefault("HYDRA_FULL_ERROR", "1")
     try:
         _entry()
+    except ValueError as exc:
+        if not str(exc).startswith("Only one of --run"):  # Hydra's check of its own flags
+            raise
+        fail(f"{exc} (to see a sweep's config, drop -m: python -m uloc {verb} ... --cfg job)", 2)
     except (HydraException, OmegaConfBaseException) as exc:
         if os.environ.get("ULOC_DEBUG"):
             raise

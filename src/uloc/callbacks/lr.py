@@ -22,4 +22,5 @@ class StepLR(L.Callback):
             for group in opt.param_groups:
                 base = self.base_lr if self.base_lr is not None else group.setdefault("initial_lr", group["lr"])
                 group["lr"] = self.lr_at(trainer.current_epoch, base)
-        pl_module.log("train/lr", trainer.optimizers[0].param_groups[0]["lr"], on_epoch=True, on_step=False)
+        pl_module.log("train/lr", trainer.optimizers[0].param_groups[0]["lr"], on_epoch=True, on_step=False,
+                    sync_dist=getattr(trainer, "world_size", 1) > 1)

@@ -40,25 +40,60 @@ def _identity_collate(batch):
     return batch
 
 
+def process_group() -> tuple[int, int]:
+    """(rank, world size) of this process: (0, 1) unless torch.distributed is initialized."""
+    dist = torch.distributed
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
 class EpochShuffleSampler(torch.utils.data.Sampler):
     """A shuffle whose order depends only on (seed, epoch), not on the global RNG's history.
 
     Lightning calls ``set_epoch`` at each epoch start, so a run resumed from a checkpoint sees
     the same order in each epoch as an uninterrupted run (the default RandomSampler draws from
-    the global RNG, whose state a checkpoint does not hold)."""
+    the global RNG, whose state a checkpoint does not hold).
 
-    def __init__(self, n: int, seed: int = 0):
+    With ``world_size`` > 1 (DDP) every rank draws the same permutation and takes every
+    ``world_size``-th index from ``rank``; the permutation is padded by wrapping around so that
+    all ranks run the same number of steps (a rank with one batch fewer would hang the others
+    in the gradient all-reduce)."""
+
+    def __init__(self, n: int, seed: int = 0, rank: int = 0, world_size: int = 1):
+        if not 0 <= rank < world_size:
+            raise ValueError(f"rank {rank} outside world size {world_size}")
         self.n, self.seed, self.epoch = int(n), int(seed), 0
+        self.rank, self.world_size = int(rank), int(world_size)
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
 
     def __len__(self) -> int:
-        return self.n
+        return -(-self.n // self.world_size)
 
     def __iter__(self):
         g = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
-        return iter(torch.randperm(self.n, generator=g).tolist())
+        order = torch.randperm(self.n, generator=g)
+        if self.world_size > 1:
+            pad = len(self) * self.world_size - self.n
+            order = torch.cat([order, order[:pad]])[self.rank :: self.world_size]
+        return iter(order.tolist())
+
+
+class ShardSampler(torch.utils.data.Sampler):
+    """Evaluation order for DDP: rank r gets windows r, r + W, r + 2W, ... with no padding, so
+    across ranks every window is scored exactly once (Lightning's DistributedSampler repeats
+    windows to even out the ranks, which would count them twice in the test RMSE)."""
+
+    def __init__(self, n: int, rank: int = 0, world_size: int = 1):
+        self.n, self.rank, self.world_size = int(n), int(rank), int(world_size)
+
+    def __len__(self) -> int:
+        return len(range(self.rank, self.n, self.world_size))
+
+    def __iter__(self):
+        return iter(range(self.rank, self.n, self.world_size))
 
 
 class WindowDataset(Dataset):
@@ -171,6 +206,10 @@ class UWBDataModule(L.LightningDataModule):
         """The sequences of ``role`` (``train``, ``val`` or ``test``) as configured."""
         raise NotImplementedError
 
+    def read_file(self, path: str | Path) -> Sequence:
+        """One file in this data's format (for ``predict`` on a sequence outside the split)."""
+        raise ULocError(f"{type(self).__name__} cannot read single files")
+
     # -- geometry -----------------------------------------------------------------------
     @property
     def output_dim(self) -> int:
@@ -248,6 +287,22 @@ class UWBDataModule(L.LightningDataModule):
         xs, ys = self.x_scaler.state(), self.y_scaler.state()
         return {"x_min": xs["min"], "x_span": xs["span"], "y_min": ys["min"], "y_span": ys["span"]}
 
+    def _train_val_sequences(self) -> tuple[list[Sequence], list[Sequence]]:
+        """The training sequences less their last ``val_fraction`` (which joins the validation
+        sequences): what the model trains on."""
+        train = self.load_sequences("train")
+        if not train:
+            raise ULocError("no training sequences: data.train lists none that are present")
+        val = self.load_sequences("val")
+        if self.val_fraction > 0:
+            kept = []
+            for seq in train:
+                cut = int(round(len(seq) * (1.0 - self.val_fraction)))
+                kept.append(seq.slice(0, cut))
+                val.append(seq.slice(cut, len(seq), name=f"{seq.name}:val"))
+            train = kept
+        return train, val
+
     # -- Lightning hooks ----------------------------------------------------------------
     def setup(self, stage: str | None = None) -> None:
         roles = ["train", "val", "test"] if stage in (None, "fit") else ["test"]
@@ -258,17 +313,7 @@ class UWBDataModule(L.LightningDataModule):
         if all(r in self.splits for r in roles):
             return
         if "train" in roles and "train" not in self.splits:
-            train = self.load_sequences("train")
-            if not train:
-                raise ULocError("no training sequences: data.train lists none that are present")
-            val = self.load_sequences("val")
-            if self.val_fraction > 0:
-                kept = []
-                for seq in train:
-                    cut = int(round(len(seq) * (1.0 - self.val_fraction)))
-                    kept.append(seq.slice(0, cut))
-                    val.append(seq.slice(cut, len(seq), name=f"{seq.name}:val"))
-                train = kept
+            train, val = self._train_val_sequences()
             self.splits["train"] = self._build_split(train)
             self.splits["val"] = self._build_split(val)
             if self.x_scaler is None:
@@ -299,10 +344,10 @@ class UWBDataModule(L.LightningDataModule):
         return flat.reshape(len(flat), self.num_tags, self.pos_dim).mean(axis=1)
 
     def train_positions(self) -> np.ndarray | None:
-        """Labelled tag midpoints of the training rows (loaded when only testing), or None."""
+        """Labelled tag midpoints of the rows trained on (loaded when only testing), or None."""
         if "train" not in self.splits:
             try:
-                self.splits["train"] = self._build_split(self.load_sequences("train"))
+                self.splits["train"] = self._build_split(self._train_val_sequences()[0])
             except Exception as exc:  # training files absent where a checkpoint is tested
                 log.info("coverage scores skipped: training sequences unavailable (%s)", exc)
                 return None
@@ -332,11 +377,18 @@ class UWBDataModule(L.LightningDataModule):
         return WindowDataset(x, y, split.starts, split.seq_ids, self.seq_len)
 
     def _loader(self, role: str, shuffle: bool, batch_size: int) -> DataLoader:
+        """The loaders shard themselves across DDP ranks (the tasks turn Lightning's
+        ``use_distributed_sampler`` off): training padded to equal steps, evaluation unpadded."""
         dataset = self.dataset(role)
+        rank, world = process_group()
+        if shuffle:
+            sampler = EpochShuffleSampler(len(dataset), self.shuffle_seed, rank, world)
+        else:
+            sampler = ShardSampler(len(dataset), rank, world) if world > 1 else None
         return DataLoader(
             dataset,
             batch_size=batch_size,
-            sampler=EpochShuffleSampler(len(dataset), self.shuffle_seed) if shuffle else None,
+            sampler=sampler,
             num_workers=self.num_workers,
             collate_fn=_identity_collate,
             persistent_workers=self.num_workers > 0,

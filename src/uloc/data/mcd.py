@@ -89,6 +89,10 @@ class MCDDataModule(UWBDataModule):
                      role, len(missing), len(names), folder, ", ".join(missing))
         return [read_mcd_csv(folder / f"{n}_packed.csv", name=n) for n in present]
 
+    def read_file(self, path) -> Sequence:
+        path = Path(path)
+        return read_mcd_csv(path, name=path.stem.removesuffix("_packed"))
+
     # -- frame G ------------------------------------------------------------------------
     def site(self):
         """The site file (anchors, T_G_L), or None when the data has none."""

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from uloc.data.base import UWBDataModule, resolve_root
 from uloc.data.readers import Sequence, read_ronet_csv
 from uloc.errors import ULocError
@@ -49,3 +51,7 @@ class RoNetDataModule(UWBDataModule):
                 )
             out.append(read_ronet_csv(path, name=name.rsplit("/", 1)[-1], n_anchors=self.n_file_anchors, period=self.bin_s))
         return out
+
+    def read_file(self, path) -> Sequence:
+        path = Path(path)
+        return read_ronet_csv(path, name=path.stem, n_anchors=self.n_file_anchors, period=self.bin_s)

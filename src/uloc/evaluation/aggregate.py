@@ -26,6 +26,23 @@ log = logging.getLogger("uloc")
 
 GROUP_TAGS = ("model", "data", "label_source", "tags", "ablation")
 SWEEP_ENV = "ULOC_SWEEP_ID"
+#: the sweep's id, written into the sweep directory when it starts, so that jobs find it whichever
+#: launcher ran them (local processes, joblib workers, SLURM nodes sharing the file system)
+SWEEP_FILE = ".uloc_sweep_id"
+
+
+def current_sweep_id() -> str | None:
+    """The id of the multirun this job belongs to (``ULOC_SWEEP_ID``, else the id file in
+    Hydra's sweep directory), or None outside a sweep."""
+    if os.environ.get(SWEEP_ENV):
+        return os.environ[SWEEP_ENV]
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    if not HydraConfig.initialized() or HydraConfig.get().mode != RunMode.MULTIRUN:
+        return None
+    path = Path(str(HydraConfig.get().sweep.dir)) / SWEEP_FILE
+    return path.read_text().strip() if path.is_file() else None
 
 
 def find_runs(client: mlflow.MlflowClient, experiment: str, filters: dict[str, str | None],
@@ -79,7 +96,8 @@ def markdown_table(summary: pd.DataFrame, base: str = "test/rmse") -> str:
         return f"(no {base} metrics)"
     part = part.assign(sequence=part.metric.str.slice(len(base) + 1).replace("", "overall"),
                        column=part.model + " (" + part.label_source + ", " + part.tags + ")")
-    cell = part.apply(lambda r: f"{r['mean']:.2f} ± {r['std']:.2f}" if r["n"] > 1 else f"{r['mean']:.2f}", axis=1)
+    cell = part.apply(lambda r: f"{r['mean']:.2f} ± {r['std']:.2f}" if r["n"] > 1 and np.isfinite(r["std"])
+                      else f"{r['mean']:.2f}", axis=1)
     table = part.assign(cell=cell).pivot_table(index="sequence", columns="column", values="cell", aggfunc="first")
     order = [s for s in table.index if s != "overall"] + (["overall"] if "overall" in table.index else [])
     table = table.loc[order]
@@ -89,6 +107,70 @@ def markdown_table(summary: pd.DataFrame, base: str = "test/rmse") -> str:
     for seq, row in table.iterrows():
         lines.append(f"| {seq} | " + " | ".join(str(v) if isinstance(v, str) else "" for v in row) + " |")
     return "\n".join(lines)
+
+
+UNCERTAINTY = [("NLL", "nll", None), ("1σ region", "cover_1sigma", "cover_1sigma_nominal"),
+               ("2σ region", "cover_2sigma", "cover_2sigma_nominal"),
+               ("±1σ per axis", "cover_axis_1sigma", "cover_axis_1sigma_nominal"), ("sharpness", "sharpness", None)]
+
+
+def uncertainty_table(summary: pd.DataFrame) -> str | None:
+    """Gaussian head (mean over seeds) against the seed ensemble's spread (and the mixture):
+    NLL, observed (nominal) coverage, sharpness; None when no run has uncertainty scores."""
+    rows = []
+    estimates = [("Gaussian head, mean over seeds", "test/"), ("seed ensemble: spread of the seeds", "ensemble/spread/"),
+                 ("seed ensemble: mixture (heads + spread)", "ensemble/mixture/")]
+    for group, sub in summary.groupby(list(GROUP_TAGS)):
+        values = dict(zip(sub.metric, sub["mean"], strict=True))
+        for label, prefix in estimates:
+            if f"{prefix}nll" not in values:
+                continue
+            cells = []
+            for _, key, nominal in UNCERTAINTY:
+                value = values[f"{prefix}{key}"]
+                if nominal:
+                    cells.append(f"{100 * value:.1f} % ({100 * values[prefix + nominal]:.1f} %)")
+                else:
+                    cells.append(f"{value:.3f}")
+            rows.append(f"| {group[0]} ({group[2]}, {group[3]}) | {label} | " + " | ".join(cells) + " |")
+    if not rows:
+        return None
+    head = "| model | estimate | " + " | ".join(h for h, _, _ in UNCERTAINTY) + " |"
+    return "\n".join([head, "|" + "---|" * (len(UNCERTAINTY) + 2), *rows])
+
+
+def add_ensembles(client, runs: list, summary: pd.DataFrame, out_dir: Path) -> pd.DataFrame:
+    """Per group with >= 2 seeds: the seed ensemble's RMSE and uncertainty scores as summary
+    rows (``ensemble/...``), and a reliability plot comparing it with the Gaussian head."""
+    from uloc.evaluation.ensemble import download_predictions, seed_ensemble
+    from uloc.evaluation.uncertainty import reliability_plot
+
+    extra = []
+    by_group: dict[tuple, list] = {}
+    for run in runs:
+        by_group.setdefault(tuple(run.data.tags.get(t, "") for t in GROUP_TAGS), []).append(run)
+    for group, members in by_group.items():
+        if len(members) < 2:
+            continue
+        members = sorted(members, key=lambda r: int(r.data.tags.get("seed", -1)))
+        frames = download_predictions(client, members)
+        if frames is None:
+            continue
+        scale = 100.0 if any("test/rmse_cm" in r.data.metrics for r in members) else 1.0
+        try:
+            metrics, curves = seed_ensemble(frames, scale)
+        except ValueError as exc:
+            log.warning("seed ensemble of %s skipped: %s", group, exc)
+            continue
+        seeds = ",".join(r.data.tags.get("seed", "") for r in members)
+        extra += [{**dict(zip(GROUP_TAGS, group, strict=True)), "metric": k, "mean": v, "std": float("nan"),
+                   "n": len(members), "seeds": seeds} for k, v in metrics.items()]
+        out_dir.mkdir(parents=True, exist_ok=True)
+        reliability_plot(out_dir / f"reliability_{group[0]}_{group[2]}_{group[3]}.png", curves,
+                         f"{group[0]} ({group[2]}, {group[3]}), seeds {seeds}")
+    if not extra:
+        return summary
+    return pd.concat([summary, pd.DataFrame(extra)], ignore_index=True)
 
 
 def write_outputs(summary: pd.DataFrame, out_dir: Path, title: str, stem: str = "aggregate") -> tuple[Path, Path]:
@@ -103,6 +185,13 @@ def write_outputs(summary: pd.DataFrame, out_dir: Path, title: str, stem: str = 
                           ("test/rmse_uncovered", "Uncovered test positions")):
         if summary.metric.str.startswith(base).any():
             parts += ["", f"## {heading}", "", markdown_table(summary, base)]
+    if summary.metric.str.startswith("ensemble/rmse").any():
+        parts += ["", "## Seed ensemble (mean of the seeds' predictions), paper's metric", "",
+                  markdown_table(summary, "ensemble/rmse")]
+    table = uncertainty_table(summary)
+    if table:
+        parts += ["", "## Uncertainty (tag midpoint; coverage observed (nominal), NLL in nats with metres, "
+                  "sharpness = RMS σ)", "", table]
     md_path.write_text("\n".join(parts) + "\n")
     return csv_path, md_path
 
@@ -121,7 +210,7 @@ def log_parent(client: mlflow.MlflowClient, experiment: str, runs: list, summary
     for _, row in summary.iterrows():
         prefix = f"{row['model']}-{row['label_source']}-{row['tags']}/" if several else ""
         client.log_metric(pid, f"{prefix}{row['metric']}/mean", float(row["mean"]))
-        if row["n"] > 1:
+        if row["n"] > 1 and np.isfinite(row["std"]):
             client.log_metric(pid, f"{prefix}{row['metric']}/std", float(row["std"]))
     for path in files:
         client.log_artifact(pid, str(path))
@@ -139,6 +228,7 @@ def aggregate(tracking_uri: str, experiment: str, filters: dict, out_dir: Path, 
         shown = ", ".join(f"{k}={v}" for k, v in filters.items() if v is not None) or "no filter"
         raise ULocError(f"aggregate: no finished fit runs in experiment {experiment!r} of {tracking_uri} ({shown})")
     summary = summarize(runs)
+    summary = add_ensembles(client, runs, summary, out_dir)
     for group, sub in summary.groupby(list(GROUP_TAGS)):
         found = sub.seeds.iloc[0]
         missing = sorted(set(seeds or []) - {int(x) for x in found.split(",")})
@@ -157,7 +247,19 @@ class AggregateSeeds(Callback):
     """Hydra callback: tags the sweep's runs (``sweep`` tag) and aggregates them when it ends."""
 
     def on_multirun_start(self, config: DictConfig, **kwargs) -> None:
-        os.environ[SWEEP_ENV] = uuid.uuid4().hex[:12]
+        sweep = uuid.uuid4().hex[:12]
+        os.environ[SWEEP_ENV] = sweep
+        out = Path(str(config.hydra.sweep.dir))
+        out.mkdir(parents=True, exist_ok=True)
+        (out / SWEEP_FILE).write_text(sweep + "\n")
+        lcfg = (config.get("logger") or {}).get("mlflow")
+        if lcfg is not None and config.get("task_name") in ("fit", "baseline", "test"):
+            from uloc.tasks.common import prepare_mlflow_store
+
+            try:
+                prepare_mlflow_store(lcfg, str(config.experiment_name))
+            except Exception as exc:  # the jobs will report a broken store themselves
+                log.warning("MLflow store not prepared: %s", exc)
 
     def on_multirun_end(self, config: DictConfig, **kwargs) -> None:
         sweep = os.environ.get(SWEEP_ENV)

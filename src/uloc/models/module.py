@@ -17,6 +17,8 @@ from uloc.utils import build_network
 log = logging.getLogger(__name__)
 
 UNIT_SCALE = {"m": 1.0, "cm": 100.0}
+#: ``point``: the paper's regression; ``gaussian``: a mean and a per-axis variance per tag
+HEADS = ("point", "gaussian")
 
 
 def metric_key(stage: str, unit: str, sequence: str | None = None) -> str:
@@ -40,6 +42,15 @@ class UWBLocalizer(L.LightningModule):
     """Trains ``net`` (B, S, input_dim) -> (B, S, output_dim) on scaled targets with MSE over all
     S steps; reports RMSE in ``unit`` on the last step of each window, of the tags' midpoint.
 
+    ``head="gaussian"`` doubles the network's outputs: a mean and a variance (softplus) per
+    output, trained with the Gaussian negative log-likelihood after ``warmup_epochs`` epochs of
+    MSE on the mean (a variance fitted to a still-random mean only learns "everything is far").
+    Each validation then sets ``var_scale``, the factor that puts the median of the validation
+    windows' normalised squared errors z² (tag midpoint) at the χ²(d) median (variance scaling,
+    fitted on held-out data, never on test; the median, because a mean is ruled by the few worst
+    windows); test and predict use the scaled variances. The test also reports NLL,
+    calibration and sharpness (:mod:`uloc.evaluation.uncertainty`).
+
     All constructor arguments are plain data (the network is a ``_target_`` config), so a
     checkpoint holds only tensors and plain containers and loads with ``weights_only=True``.
     The scaler lives in buffers, so ``test``/``predict`` need no training data.
@@ -57,18 +68,27 @@ class UWBLocalizer(L.LightningModule):
         weight_decay: float = 0.0,
         name: str = "",
         compile: bool = False,
+        head: str = "point",
+        warmup_epochs: int = 1,
     ):
         super().__init__()
+        if head not in HEADS:
+            raise ValueError(f"head must be one of {'|'.join(HEADS)}, got {head!r}")
+        if warmup_epochs < 0:
+            raise ValueError(f"warmup_epochs must be >= 0, got {warmup_epochs}")
         if unit not in UNIT_SCALE:
             raise ValueError(f"unit must be one of {list(UNIT_SCALE)}, got {unit!r}")
         if num_tags * pos_dim != output_dim:
             raise ValueError(f"output_dim {output_dim} != num_tags {num_tags} * pos_dim {pos_dim}")
         self.save_hyperparameters(logger=False)
-        self.net = build_network(net, input_dim=input_dim, output_dim=output_dim)
+        self.net = build_network(net, input_dim=input_dim, output_dim=output_dim * (2 if head == "gaussian" else 1))
         self.register_buffer("x_min", torch.zeros(input_dim))
         self.register_buffer("x_span", torch.ones(input_dim))
         self.register_buffer("y_min", torch.zeros(output_dim))
         self.register_buffer("y_span", torch.ones(output_dim))
+        if head == "gaussian":  # variance factor fitted on the validation windows (see above)
+            self.register_buffer("var_scale", torch.ones(()))
+        self._val_z2: list[torch.Tensor] = []
         self.val_rmse = GroupedRMSE(1)
         self.test_rmse: GroupedRMSE | None = None
         self.test_names: list[str] = []
@@ -97,6 +117,10 @@ class UWBLocalizer(L.LightningModule):
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.net.parameters())
 
+    @property
+    def _distributed(self) -> bool:
+        return self._trainer is not None and self.trainer.world_size > 1
+
     # -- steps --------------------------------------------------------------------------
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Scaled inputs (B, S, D) -> scaled outputs (B, S, O)."""
@@ -112,27 +136,69 @@ class UWBLocalizer(L.LightningModule):
                               "running the network eagerly", RuntimeWarning, stacklevel=2)
         return self.net(x)
 
+    def split_output(self, out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Network output -> (mean, variance or None), both scaled."""
+        if self.hparams.head != "gaussian":
+            return out, None
+        o = self.hparams.output_dim
+        return out[..., :o], F.softplus(out[..., o:]) + 1e-6
+
+    @torch.no_grad()
+    def predict_positions(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Unscaled inputs (B, S, input_dim) -> positions (B, S, output_dim) in metres and the
+        predicted standard deviations (or None), with the scaler stored in the model."""
+        mean, var = self.split_output(self.net(self.scale_x(x)))
+        return self.unscale_y(mean), None if var is None else (var * self.var_scale).sqrt() * self.y_span
+
     def training_step(self, batch, batch_idx):
-        pred = self(batch["x"])
-        loss = F.mse_loss(pred, batch["y"])
+        pred, var = self.split_output(self(batch["x"]))
+        if var is not None and self.current_epoch >= self.hparams.warmup_epochs:
+            loss = F.gaussian_nll_loss(pred, batch["y"], var)
+        else:
+            loss = F.mse_loss(pred, batch["y"])
         if not torch.isfinite(loss):
             raise FloatingPointError(f"training loss is {loss.item()} at epoch {self.current_epoch}, batch {batch_idx}")
-        self.log("train/loss", loss, on_step=False, on_epoch=True, prog_bar=True, batch_size=len(pred))
+        self.log("train/loss", loss, on_step=False, on_epoch=True, prog_bar=True, batch_size=len(pred),
+                 sync_dist=self._distributed)
         return loss
 
-    def _last_step_positions(self, batch):
-        pred = self.unscale_y(self(batch["x"])[:, -1])  # (B, O) metres
+    def _last_step_positions(self, batch, calibrated: bool = True):
+        mean, var = self.split_output(self(batch["x"])[:, -1])
+        pred = self.unscale_y(mean)  # (B, O) metres
         target = self.unscale_y(batch["y"][:, -1])
+        if var is not None:
+            var = var * self.y_span**2 * (self.var_scale if calibrated else 1.0)  # metres²
         h = self.hparams
-        return pred, target, position_of_interest(pred, h.num_tags, h.pos_dim), position_of_interest(target, h.num_tags, h.pos_dim)
+        p, q = position_of_interest(pred, h.num_tags, h.pos_dim), position_of_interest(target, h.num_tags, h.pos_dim)
+        return pred, target, p, q, var
 
     def validation_step(self, batch, batch_idx):
-        _, _, p, q = self._last_step_positions(batch)
+        pred, target, p, q, var = self._last_step_positions(batch, calibrated=False)
         self.val_rmse.update(p, q)
+        if var is not None:
+            from uloc.evaluation.uncertainty import midpoint_variance
+
+            h = self.hparams
+            var_mid = midpoint_variance(var.double(), h.num_tags, h.pos_dim)
+            self._val_z2.append(((p - q).double() ** 2 / var_mid.clamp_min(1e-12)).sum(1).cpu())
 
     def on_validation_epoch_end(self):
+        if self.hparams.head == "gaussian":
+            z2 = torch.cat(self._val_z2) if self._val_z2 else torch.zeros(0, dtype=torch.float64)
+            if self._distributed:
+                shards = [None] * torch.distributed.get_world_size()
+                torch.distributed.all_gather_object(shards, z2)
+                z2 = torch.cat(shards)
+            if len(z2) and self.current_epoch >= self.hparams.warmup_epochs:
+                from scipy import stats
+
+                median = float(stats.chi2.ppf(0.5, self.hparams.pos_dim))
+                self.var_scale.fill_(max(float(z2.median()) / median, 1e-6))
+            self.log("val/var_scale", self.var_scale.float(), sync_dist=self._distributed)
+            self._val_z2 = []
         value = self.val_rmse.compute()["overall"] * UNIT_SCALE[self.hparams.unit]
-        self.log(metric_key("val", self.hparams.unit), value.float(), prog_bar=True)
+        # compute() already summed the states over DDP ranks; sync_dist only keeps Lightning quiet
+        self.log(metric_key("val", self.hparams.unit), value.float(), prog_bar=True, sync_dist=self._distributed)
         self.val_rmse.reset()
 
     def on_test_start(self):
@@ -142,21 +208,44 @@ class UWBLocalizer(L.LightningModule):
         self._test_rows = []
 
     def test_step(self, batch, batch_idx):
-        pred, target, p, q = self._last_step_positions(batch)
+        pred, target, p, q, var = self._last_step_positions(batch)
         self.test_rmse.update(p, q, batch["seq"])
-        self._test_rows.append({"seq": batch["seq"].cpu(), "end": batch["end"].cpu(),
-                                "pred": pred.detach().cpu(), "target": target.cpu()})
+        row = {"seq": batch["seq"].cpu(), "end": batch["end"].cpu(), "pred": pred.detach().cpu(), "target": target.cpu()}
+        if var is not None:
+            row["var"] = var.detach().cpu()
+        self._test_rows.append(row)
 
     def on_test_epoch_end(self):
         results, self.test_counts = rmse_results(self.test_rmse.compute(), self.test_names, self.hparams.unit)
         for key, value in results.items():
-            self.log(key, value)
+            self.log(key, value, sync_dist=self._distributed)
         self.test_results = results
         rows = self._test_rows
-        self.test_predictions = {
-            k: torch.cat([r[k] for r in rows]).numpy() for k in ("seq", "end", "pred", "target")
-        } if rows else {}
+        if self._distributed:  # every rank scored a disjoint shard: gather all windows, in order
+            shards = [None] * torch.distributed.get_world_size()
+            torch.distributed.all_gather_object(shards, rows)
+            rows = [r for shard in shards for r in shard]
+            if rows:
+                end = torch.cat([r["end"] for r in rows])
+                order = torch.argsort(end)
+                rows = [{k: torch.cat([r[k] for r in rows])[order] for k in rows[0]}]
+        self.test_predictions = {k: torch.cat([r[k] for r in rows]).numpy() for k in rows[0]} if rows else {}
         self._test_rows = []
+        if "var" in self.test_predictions:
+            scores = self.uncertainty_scores(self.test_predictions)
+            for key, value in scores.items():
+                self.log(key, value, sync_dist=self._distributed)
+            self.test_results.update(scores)
+
+    def uncertainty_scores(self, pred: dict[str, np.ndarray]) -> dict[str, float]:
+        """``test/nll``, ``test/cover_*`` (observed and nominal), ``test/sharpness`` of the
+        tags' midpoint, from test predictions with variances."""
+        from uloc.evaluation.uncertainty import gaussian_scores, midpoint_variance
+
+        h = self.hparams
+        err = (pred["pred"] - pred["target"]).reshape(len(pred["pred"]), h.num_tags, h.pos_dim).mean(axis=1)
+        var = midpoint_variance(pred["var"], h.num_tags, h.pos_dim)
+        return {f"test/{k}": v for k, v in gaussian_scores(err, var, UNIT_SCALE[h.unit]).items()}
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         # the run's config as plain data, so `test` can rebuild the data module

@@ -32,6 +32,9 @@ def quiet_known_warnings() -> None:
     warnings.filterwarnings("ignore", message=r".*Checkpoint directory .* exists and is not empty.*")
     # Lightning >= 2.5 on torch >= 2.10 warns about its own use of torch's pytree API
     warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\)` is deprecated.*")
+    # trainer=ddp sets broadcast_buffers=False, which works on every torch we support (its
+    # replacement forward_sync_buffers exists only in recent torch)
+    warnings.filterwarnings("ignore", message=r".*`broadcast_buffers` is deprecated.*")
     # MLflow's SQLite store logs schema migrations at INFO on first use
     logging.getLogger("alembic").setLevel(logging.WARNING)
     root = logging.getLogger()
@@ -125,8 +128,11 @@ def run_tags(cfg: DictConfig, dm: UWBDataModule, model_name: str) -> dict[str, s
         "seed": str(cfg.seed),
         "task": str(cfg.task_name),
     }
-    if os.environ.get("ULOC_SWEEP_ID"):
-        out["sweep"] = os.environ["ULOC_SWEEP_ID"]
+    from uloc.evaluation.aggregate import current_sweep_id
+
+    sweep = current_sweep_id()
+    if sweep:
+        out["sweep"] = sweep
     return out
 
 
@@ -138,9 +144,9 @@ def build_loggers(cfg: DictConfig, tags: dict[str, str], run_id: str | None = No
         kwargs = {}
         if "MLFlowLogger" in str(lcfg._target_):
             kwargs["tags"] = tags
-            uri = str(lcfg.get("tracking_uri") or "")
-            if lcfg.get("artifact_location") is None and uri == "sqlite:///mlflow.db":
-                kwargs["artifact_location"] = Path("mlartifacts").resolve().as_uri()
+            location = artifact_location(lcfg)
+            if location:
+                kwargs["artifact_location"] = location
             if run_id:
                 kwargs["run_id"] = run_id  # a resumed fit continues its run
         try:
@@ -148,6 +154,32 @@ def build_loggers(cfg: DictConfig, tags: dict[str, str], run_id: str | None = No
         except hydra.errors.InstantiationException as exc:
             raise ULocError(f"logger.{name}: {str(exc.__cause__ or exc).splitlines()[0]}") from None
     return loggers
+
+
+def artifact_location(lcfg) -> str | None:
+    """Where a new experiment of the MLflow logger config keeps artifacts: its
+    ``artifact_location``, or ./mlartifacts for the default store (MLflow's own default for a
+    SQLite store would be ./mlruns)."""
+    if lcfg.get("artifact_location") is not None:
+        return str(lcfg.artifact_location)
+    if str(lcfg.get("tracking_uri") or "") == "sqlite:///mlflow.db":
+        return Path("mlartifacts").resolve().as_uri()
+    return None
+
+
+def prepare_mlflow_store(lcfg, experiment: str) -> None:
+    """Create the store's schema and the experiment once, before parallel jobs start: jobs that
+    start together would otherwise race to migrate a new SQLite store or to create the
+    experiment."""
+    import mlflow
+
+    client = mlflow.MlflowClient(str(lcfg.tracking_uri))
+    if client.get_experiment_by_name(experiment) is None:
+        try:
+            client.create_experiment(experiment, artifact_location=artifact_location(lcfg))
+        except mlflow.exceptions.MlflowException:
+            if client.get_experiment_by_name(experiment) is None:  # not a lost race: a real error
+                raise
 
 
 def build_callbacks(cfg: DictConfig, monitor: str) -> list:
@@ -168,15 +200,52 @@ def build_callbacks(cfg: DictConfig, monitor: str) -> list:
 
 
 def build_trainer(cfg: DictConfig, callbacks, loggers) -> L.Trainer:
+    """The trainer; our data modules shard their loaders across DDP ranks themselves (unpadded
+    for evaluation, so no test window counts twice), hence ``use_distributed_sampler=False``.
+    Build it before touching a logger's run: it fixes this process's rank."""
     check_types(cfg.trainer, "trainer")
     try:
-        return hydra.utils.instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False)
+        trainer = hydra.utils.instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False,
+                                          use_distributed_sampler=False)
     except hydra.errors.InstantiationException as exc:
         raise ULocError(f"trainer: {str(exc.__cause__ or exc).splitlines()[0]}") from None
+    check_relaunch(trainer)
+    return trainer
+
+
+def check_relaunch(trainer: L.Trainer) -> None:
+    """Refuse DDP that Lightning would start by re-running the command line inside a local
+    multirun: each worker would re-run the whole sweep. (Under SLURM or torchrun the cluster
+    starts the processes and nothing is re-run.)"""
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+    from lightning.pytorch.strategies.launchers.subprocess_script import _SubprocessScriptLauncher
+
+    strategy = trainer.strategy
+    launcher = getattr(strategy, "launcher", None)
+    env = getattr(strategy, "cluster_environment", None)
+    if (isinstance(launcher, _SubprocessScriptLauncher) and env is not None
+            and not env.creates_processes_externally and HydraConfig.initialized()
+            and HydraConfig.get().mode == RunMode.MULTIRUN):
+        raise ULocError("trainer=ddp in a local multirun (-m): Lightning starts DDP workers by re-running "
+                        "the command line, which would re-run the sweep; run one DDP fit per command, "
+                        "or sweep with hydra/launcher=slurm (one task per device)")
 
 
 def mlflow_logger(loggers) -> MLFlowLogger | None:
+    """The MLflow logger, on the global-zero process only (DDP workers log nothing)."""
+    if not is_global_zero():
+        return None
     return next((lg for lg in loggers if isinstance(lg, MLFlowLogger)), None)
+
+
+def is_global_zero() -> bool:
+    """Whether this process writes outputs and logs: rank 0 of a DDP job, or a plain run.
+    Lightning sets the rank when the trainer is built (and from RANK / LOCAL_RANK /
+    SLURM_PROCID at import)."""
+    from lightning.pytorch.utilities.rank_zero import rank_zero_only
+
+    return getattr(rank_zero_only, "rank", 0) == 0
 
 
 def flatten(d: dict, prefix: str = "") -> dict[str, str]:
@@ -197,6 +266,8 @@ NOT_PARAMS = ("hydra", "ckpt_path", "paths/output_dir")
 def log_params(loggers, cfg: DictConfig) -> None:
     """The resolved config as parameters; a resumed run logs only what it has not logged yet
     (MLflow refuses to change a logged parameter)."""
+    if not is_global_zero():
+        return
     params = {k: v for k, v in flatten(plain(cfg)).items() if not k.startswith(NOT_PARAMS)}
     for lg in loggers:
         if isinstance(lg, MLFlowLogger):
@@ -212,13 +283,15 @@ def log_params(loggers, cfg: DictConfig) -> None:
 
 
 def describe_model(model: UWBLocalizer, name: str) -> None:
+    if not is_global_zero():
+        return
     log.info("model %s: %s parameters", name, count_parameters(model.net))
     print(f"[uloc] model {name}: {model.num_parameters:,} parameters ({count_parameters(model.net)})", flush=True)
 
 
 def write_predictions(path: Path, model: UWBLocalizer, dm: UWBDataModule) -> Path | None:
     """predictions.csv: one row per test window (its last step): sequence, t, predicted and
-    labelled tag positions, unit metres."""
+    labelled tag positions, and the predicted std per axis with a Gaussian head; unit metres."""
     pred = model.test_predictions
     if not pred:
         return None
@@ -226,7 +299,10 @@ def write_predictions(path: Path, model: UWBLocalizer, dm: UWBDataModule) -> Pat
     names = np.asarray(split.names, dtype=object)
     axes = "xyz"[: dm.pos_dim]
     frame = {"sequence": names[pred["seq"]], "t": split.t[pred["end"]]}
-    for which, values in (("pred", pred["pred"]), ("label", pred["target"])):
+    columns = [("pred", pred["pred"]), ("label", pred["target"])]
+    if "var" in pred:
+        columns.append(("std", np.sqrt(pred["var"])))
+    for which, values in columns:
         values = values.reshape(len(values), dm.num_tags, dm.pos_dim)
         for k, tag in enumerate(dm.tag_index):
             for j, ax in enumerate(axes):
@@ -257,6 +333,16 @@ def format_table(metrics: dict[str, float], names: list[str], counts: dict[str, 
     return "\n".join(lines)
 
 
+def format_uncertainty(metrics: dict[str, float], unit: str, prefix: str = "test/") -> str:
+    """One line per uncertainty score of the Gaussian head (observed vs nominal coverage)."""
+    m = {k[len(prefix):]: v for k, v in metrics.items() if k.startswith(prefix)}
+    return (f"uncertainty (tag midpoint): NLL {m['nll']:.3f} nats (metres); inside the 1σ region "
+            f"{100 * m['cover_1sigma']:.1f} % (nominal {100 * m['cover_1sigma_nominal']:.1f} %), 2σ "
+            f"{100 * m['cover_2sigma']:.1f} % ({100 * m['cover_2sigma_nominal']:.1f} %), ±1σ per axis "
+            f"{100 * m['cover_axis_1sigma']:.1f} % ({100 * m['cover_axis_1sigma_nominal']:.1f} %); "
+            f"sharpness (RMS σ) {m['sharpness']:.3f} {unit}")
+
+
 def make_plots(out: Path, model: UWBLocalizer, dm: UWBDataModule, mlf) -> list[Path]:
     """Trajectory, error-CDF and curve figures; a plotting problem is logged, never fatal."""
     from uloc.evaluation import plots
@@ -274,6 +360,17 @@ def make_plots(out: Path, model: UWBLocalizer, dm: UWBDataModule, mlf) -> list[P
         names = dm.splits["test"].names
         paths = plots.trajectory_plots(out, names, pred["seq"], label_mid, err, site, to_g, dm.unit)
         paths.append(plots.error_cdf(out, names, pred["seq"], err, dm.unit, str(model.hparams.get("name", ""))))
+        if "var" in pred:
+            from uloc.evaluation.uncertainty import (
+                midpoint_variance,
+                reliability_curve,
+                reliability_plot,
+            )
+
+            var = midpoint_variance(pred["var"], dm.num_tags, dm.pos_dim)
+            curve = reliability_curve(pred_mid - label_mid, var)
+            paths.append(reliability_plot(out / "reliability.png", {"Gaussian head": curve},
+                                          f"{model.hparams.get('name', '')} on {dm.name}: calibration"))
         if mlf is not None:
             history = {k: [(m.step, m.value) for m in mlf.experiment.get_metric_history(mlf.run_id, k)]
                        for k in ("train/loss", "val/rmse", "val/rmse_cm", "train/lr")}
@@ -287,9 +384,12 @@ def make_plots(out: Path, model: UWBLocalizer, dm: UWBDataModule, mlf) -> list[P
 
 
 def finish_test(cfg, model: UWBLocalizer, dm: UWBDataModule, loggers, extra: dict | None = None) -> dict:
-    """Print the table, write metrics.json and predictions.csv, log them to MLflow."""
-    out = output_dir(cfg)
+    """Print the table, write metrics.json and predictions.csv, log them to MLflow (on the
+    global-zero process; DDP workers return the metrics, which hold every rank's windows)."""
     metrics = dict(model.test_results)
+    if not is_global_zero():
+        return metrics
+    out = output_dir(cfg)
     scores = dm.extra_scores(model.test_predictions, scale=UNIT_SCALE[dm.unit])
     metrics.update(scores)
     if scores:
@@ -302,6 +402,8 @@ def finish_test(cfg, model: UWBLocalizer, dm: UWBDataModule, loggers, extra: dic
     print(f"\n[uloc] test RMSE ({dm.name}, last step of each window, "
           f"{'midpoint of the tags' if dm.num_tags > 1 else 'one tag'}, unit {dm.unit}):")
     print(format_table(metrics, model.test_names, model.test_counts, dm.unit))
+    if "test/nll" in metrics:
+        print(format_uncertainty(metrics, dm.unit))
     if "test/rmse_G" in metrics:
         print("RMSE_G: against the survey-grade truth in frame G (xy: horizontal only); uncov.: fraction of "
               f"test windows farther than {dm.coverage_radius:g} m from every training position")
@@ -339,8 +441,32 @@ def run_state(cfg, loggers):
         raise
 
 
-def set_threads() -> None:
-    """Respect an explicit thread budget (e.g. parallel sweeps): ULOC_NUM_THREADS."""
+def thread_budget() -> tuple[int | None, str]:
+    """(torch threads for this job, why): ``ULOC_NUM_THREADS`` when set; under the joblib
+    launcher the machine's cores shared among its ``n_jobs`` parallel jobs; under SLURM the
+    job's ``SLURM_CPUS_PER_TASK``; else None (torch's default: all cores)."""
     n = os.environ.get("ULOC_NUM_THREADS")
     if n:
-        torch.set_num_threads(int(n))
+        if not n.isdigit() or int(n) < 1:
+            raise ULocError(f"ULOC_NUM_THREADS={n!r}: expected a positive integer")
+        return int(n), "ULOC_NUM_THREADS"
+    from hydra.core.hydra_config import HydraConfig
+
+    if HydraConfig.initialized():
+        launcher = HydraConfig.get().get("launcher") or {}
+        if "JoblibLauncher" in str(launcher.get("_target_", "")):
+            cores = os.cpu_count() or 1
+            jobs = int(launcher.get("n_jobs", -1))
+            jobs = cores if jobs < 1 else jobs
+            return max(1, cores // jobs), f"{cores} cores / {jobs} joblib jobs"
+    if os.environ.get("SLURM_CPUS_PER_TASK", "").isdigit():
+        return int(os.environ["SLURM_CPUS_PER_TASK"]), "SLURM_CPUS_PER_TASK"
+    return None, "torch default"
+
+
+def set_threads() -> None:
+    """Apply :func:`thread_budget`, so parallel jobs do not oversubscribe the cores."""
+    n, why = thread_budget()
+    if n is not None:
+        torch.set_num_threads(n)
+    log.info("torch threads: %d (%s)", torch.get_num_threads(), why)

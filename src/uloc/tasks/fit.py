@@ -27,7 +27,7 @@ def fit(cfg: DictConfig) -> tuple[dict[str, float], dict]:
     model.uloc_config = common.plain(cfg, resolve=False)
     name = str(cfg.model.get("name", type(model.net).__name__))
     common.describe_model(model, name)
-    for role in ("train", "val", "test"):
+    for role in ("train", "val", "test") if common.is_global_zero() else ():
         split = dm.splits[role]
         print(f"[uloc] {role}: {len(split.starts):,} windows from {len(split.names)} sequences", flush=True)
 
@@ -59,9 +59,11 @@ def _test_best(cfg, model, dm, trainer, callbacks, loggers):
     if best:
         ckpt = load_checkpoint(best)
         model.load_state_dict(ckpt["state_dict"])
-        print(f"[uloc] testing the best checkpoint {best}", flush=True)
+        message = f"[uloc] testing the best checkpoint {best}"
     else:
-        print("[uloc] no checkpoint callback: testing the final weights", flush=True)
+        message = "[uloc] no checkpoint callback: testing the final weights"
+    if common.is_global_zero():
+        print(message, flush=True)
     trainer.test(model, datamodule=dm, verbose=False)
     mlf = common.mlflow_logger(loggers)
     if mlf is not None and best:

@@ -23,16 +23,22 @@ def data_config(cfg: DictConfig, ckpt: dict) -> DictConfig:
     return merged.data
 
 
+def load_module(path) -> tuple[dict, UWBLocalizer]:
+    """(checkpoint dict, the model rebuilt from it with its weights and scaler)."""
+    ckpt = load_checkpoint(path)
+    try:
+        model = UWBLocalizer(**ckpt["hyper_parameters"])
+        model.load_state_dict(ckpt["state_dict"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        raise ULocError(f"ckpt_path {path}: cannot rebuild the model ({str(exc).splitlines()[0]})") from None
+    return ckpt, model
+
+
 def test(cfg: DictConfig) -> tuple[dict[str, float], dict]:
     common.quiet_known_warnings()
     common.set_threads()
     L.seed_everything(int(cfg.seed), workers=True, verbose=False)
-    ckpt = load_checkpoint(cfg.ckpt_path)
-    try:
-        model = UWBLocalizer(**ckpt["hyper_parameters"])
-        model.load_state_dict(ckpt["state_dict"])
-    except (TypeError, ValueError, RuntimeError) as exc:
-        raise ULocError(f"ckpt_path {cfg.ckpt_path}: cannot rebuild the model ({str(exc).splitlines()[0]})") from None
+    ckpt, model = load_module(cfg.ckpt_path)
     dm = common.build_datamodule(data_config(cfg, ckpt))
     dm.set_scaler(model.scaler_state())
     dm.setup("test")

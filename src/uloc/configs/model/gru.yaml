@@ -10,3 +10,5 @@ net:
 lr: 1.0e-3
 weight_decay: 0.0
 compile: false            # true: torch.compile the network (eager fallback with a warning)
+head: point               # point | gaussian (mean + per-axis variance, Gaussian NLL; see README)
+warmup_epochs: 1          # gaussian: epochs of MSE on the mean before the NLL

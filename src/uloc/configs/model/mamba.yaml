@@ -18,3 +18,5 @@ weight_decay: 0.0         # A_log and D never get weight decay
 # CUDA); falls back to eager with a warning where compiling is impossible. The first steps of a
 # run and of each new batch shape pay the compile time (~1 min on 2 CPU cores).
 compile: true
+head: point               # point | gaussian (mean + per-axis variance, Gaussian NLL; see README)
+warmup_epochs: 1          # gaussian: epochs of MSE on the mean before the NLL

@@ -1,0 +1,132 @@
+"""``predict``: run a trained model on a packed CSV (a sequence it may never have seen).
+
+Batch mode scores the windows the data module would build for that file (``seq_len`` rows, the
+same dropping rules as ``test``) and writes one row per window, at its last step. Stream mode
+(``stream=true`` or ``--stream``) feeds the rows one at a time to a constant-cost streamer
+(:mod:`uloc.models.streaming`) and writes a row for every input row from the ``seq_len``-th on;
+on the rows that end a batch-mode window (``full_window`` = 1) both modes give the same numbers.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+from omegaconf import DictConfig
+
+from uloc.errors import ULocError
+from uloc.models.module import UNIT_SCALE
+from uloc.models.streaming import make_stream
+from uloc.tasks import common
+from uloc.tasks.test import data_config, load_module
+
+log = logging.getLogger("uloc")
+
+
+def _columns(dm, prefix: str, values: np.ndarray) -> dict[str, np.ndarray]:
+    axes = "xyz"[: dm.pos_dim]
+    values = values.reshape(len(values), dm.num_tags, dm.pos_dim)
+    out = {f"{prefix}_pt{tag}{ax}": values[:, k, j] for k, tag in enumerate(dm.tag_index) for j, ax in enumerate(axes)}
+    if dm.num_tags > 1 and prefix == "pred":
+        out.update({f"pred_mid{ax}": values[:, :, j].mean(axis=1) for j, ax in enumerate(axes)})
+    return out
+
+
+def _batch(model, x: torch.Tensor, starts: np.ndarray, seq_len: int, batch_size: int):
+    offsets = torch.arange(seq_len)
+    pos, std = [], []
+    for i in range(0, len(starts), batch_size):
+        idx = torch.as_tensor(starts[i : i + batch_size])[:, None] + offsets
+        p, s = model.predict_positions(x[idx])
+        pos.append(p[:, -1])
+        if s is not None:
+            std.append(s[:, -1])
+    return torch.cat(pos).numpy(), (torch.cat(std).numpy() if std else None)
+
+
+def _stream(model, x: torch.Tensor, seq_len: int, mode: str, compile: bool):
+    try:
+        stream = make_stream(model, seq_len, mode=mode, compile=compile)
+    except ValueError as exc:
+        raise ULocError(f"stream_mode={mode}: {exc}") from None
+    rows, pos, std, lat = [], [], [], []
+    for i in range(len(x)):
+        t0 = time.perf_counter()
+        out = stream.push(x[i])
+        lat.append(time.perf_counter() - t0)
+        if out is not None:
+            rows.append(i)
+            pos.append(out[0])
+            if out[1] is not None:
+                std.append(out[1])
+    if not rows:
+        return np.zeros(0, np.int64), np.zeros((0, model.hparams.output_dim)), None, np.asarray(lat)
+    return (np.asarray(rows), torch.stack(pos).numpy(), torch.stack(std).numpy() if std else None,
+            np.asarray(lat))
+
+
+def predict(cfg: DictConfig) -> tuple[dict[str, float], dict]:
+    common.quiet_known_warnings()
+    common.set_threads()
+    ckpt, model = load_module(cfg.ckpt_path)
+    model.eval()
+    dm = common.build_datamodule(data_config(cfg, ckpt))
+    dm.set_scaler(model.scaler_state())
+    path = Path(str(cfg.input))
+    if not path.is_file():
+        raise ULocError(f"input {path}: file not found")
+    seq = dm.read_file(path)
+    split = dm._build_split([seq])
+    if dm.input_dim != model.hparams.input_dim:
+        raise ULocError(f"input {path}: gives {dm.input_dim} model inputs, the checkpoint expects "
+                        f"{model.hparams.input_dim} (check data.tags / data.features)")
+    x = torch.from_numpy(split.x).float()
+    seq_len = dm.seq_len
+    if len(x) < seq_len:
+        raise ULocError(f"input {path}: {len(x)} rows, fewer than one window of {seq_len}")
+    ends = split.starts + seq_len - 1
+    t0 = time.perf_counter()
+    if cfg.stream:
+        rows, pos, std, latency = _stream(model, x, seq_len, str(cfg.stream_mode), bool(cfg.stream_compile))
+        full = np.isin(rows, ends).astype(np.int64)
+    else:
+        rows = ends
+        pos, std = _batch(model, x, split.starts, seq_len, int(cfg.batch_size))
+        full, latency = None, None
+    elapsed = time.perf_counter() - t0
+    frame = {"t": split.t[rows]}
+    if full is not None:
+        frame["full_window"] = full
+    frame.update(_columns(dm, "pred", pos))
+    if std is not None:
+        frame.update(_columns(dm, "std", std))
+    out = Path(str(cfg.out)) if cfg.get("out") else common.output_dir(cfg) / "predictions.csv"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    pd.DataFrame(frame).to_csv(out, index=False, float_format="%.6f")
+
+    metrics = {"predict/rows": float(len(rows)), "predict/seconds": elapsed}
+    scored = full.astype(bool) if full is not None else np.ones(len(rows), bool)
+    if scored.any():  # the file's own labels: the paper's metric on the windows both modes share
+        label = split.y[rows[scored]]
+        err = dm.midpoints(pos[scored]) - dm.midpoints(label)
+        rmse = float(np.sqrt((err**2).sum(axis=1).mean())) * UNIT_SCALE[dm.unit]
+        metrics[f"predict/rmse{'' if dm.unit == 'm' else '_' + dm.unit}"] = rmse
+    mode = "stream" if cfg.stream else "batch"
+    print(f"[uloc] {mode}: {len(rows):,} predictions for {path.name} in {elapsed:.2f} s -> {out}", flush=True)
+    if latency is not None and len(latency) > 1:
+        steady = latency[1:]  # the first row pays the compile time, if any
+        metrics["predict/first_step_s"] = float(latency[0])
+        metrics["predict/step_ms_median"] = float(np.median(steady) * 1e3)
+        metrics["predict/step_ms_p99"] = float(np.percentile(steady, 99) * 1e3)
+        print(f"[uloc] per-row latency after the first row: median {metrics['predict/step_ms_median']:.3f} ms, "
+              f"p99 {metrics['predict/step_ms_p99']:.3f} ms ({torch.get_num_threads()} threads; first row "
+              f"{latency[0]:.2f} s)")
+    key = next((k for k in metrics if k.startswith("predict/rmse")), None)
+    if key:
+        print(f"[uloc] RMSE against the file's labels ({int(scored.sum()):,} windows, tag midpoint): "
+              f"{metrics[key]:.3f} {dm.unit}")
+    return metrics, {"model": model, "datamodule": dm, "predictions": out}

@@ -1,0 +1,137 @@
+"""Scale-out: DDP across processes (gloo on CPU), parallel sweeps with the joblib launcher, the
+SLURM launcher config, the thread budget."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import mlflow
+import pandas as pd
+import pytest
+from conftest import TINY_SIM, compose_cfg
+
+from uloc.data.base import EpochShuffleSampler, ShardSampler
+from uloc.errors import ULocError
+from uloc.tasks import common
+
+
+def _uloc(tmp_path, *args, timeout=600):
+    env = {k: v for k, v in os.environ.items() if k not in ("ULOC_DEBUG", "ULOC_NUM_THREADS")}
+    return subprocess.run([sys.executable, "-m", "uloc", *args], cwd=tmp_path, env=env,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.mark.parametrize("n,world", [(10, 2), (11, 2), (7, 3), (1, 2)])
+def test_train_sampler_shards_cover_every_window_with_equal_steps(n, world):
+    shards = []
+    for rank in range(world):
+        s = EpochShuffleSampler(n, seed=4, rank=rank, world_size=world)
+        s.set_epoch(3)
+        shards.append(list(s))
+    assert len({len(x) for x in shards}) == 1  # equal steps: no rank waits in the all-reduce
+    assert sorted(set(i for x in shards for i in x)) == list(range(n))
+    assert sum(map(len, shards)) - n < world  # padding only to even out the ranks
+    single = EpochShuffleSampler(n, seed=4)
+    single.set_epoch(3)
+    assert sorted(list(single)) == list(range(n))
+    with pytest.raises(ValueError):
+        EpochShuffleSampler(n, rank=world, world_size=world)
+
+
+@pytest.mark.parametrize("n,world", [(10, 2), (11, 2), (7, 3), (1, 2)])
+def test_eval_shards_score_each_window_exactly_once(n, world):
+    shards = [list(ShardSampler(n, rank, world)) for rank in range(world)]
+    assert sorted(i for x in shards for i in x) == list(range(n))
+    assert [len(ShardSampler(n, r, world)) for r in range(world)] == list(map(len, shards))
+
+
+def test_thread_budget(monkeypatch):
+    monkeypatch.setenv("ULOC_NUM_THREADS", "3")
+    assert common.thread_budget() == (3, "ULOC_NUM_THREADS")
+    monkeypatch.setenv("ULOC_NUM_THREADS", "many")
+    with pytest.raises(ULocError, match="ULOC_NUM_THREADS"):
+        common.thread_budget()
+    monkeypatch.delenv("ULOC_NUM_THREADS")
+    monkeypatch.setenv("SLURM_CPUS_PER_TASK", "6")
+    assert common.thread_budget() == (6, "SLURM_CPUS_PER_TASK")
+
+
+def test_slurm_launcher_config_composes(tmp_path):
+    from hydra import compose, initialize_config_module
+
+    with initialize_config_module(config_module="uloc.configs", version_base="1.3"):
+        cfg = compose(config_name="fit", overrides=["hydra/launcher=slurm", "hydra.launcher.partition=gpu",
+                                                    "hydra.launcher.tasks_per_node=4"], return_hydra_config=True)
+    launcher = cfg.hydra.launcher
+    assert launcher._target_.endswith("submitit_launcher.SlurmLauncher")
+    assert launcher.partition == "gpu" and launcher.tasks_per_node == 4 and launcher.timeout_min == 720
+    assert launcher.name == "uloc-fit"
+
+
+def test_ddp_trainer_config(tmp_path):
+    cfg = compose_cfg(tmp_path, ["trainer=ddp", "trainer.devices=4", "trainer.num_nodes=2"])
+    assert cfg.trainer.strategy._target_.endswith("DDPStrategy")
+    assert cfg.trainer.devices == 4 and cfg.trainer.num_nodes == 2 and cfg.trainer.accelerator == "auto"
+
+
+def _run_metrics(client, run_id, key):
+    return [m.value for m in client.get_metric_history(run_id, key)]
+
+
+@pytest.mark.slow
+def test_ddp_two_processes_log_once_and_score_the_same_windows(tmp_path):
+    """2 DDP processes (gloo): one MLflow run, one set of outputs, and test predictions over
+    exactly the windows (and values) that a one-process test of the same checkpoint scores."""
+    args = ["fit", "model=gru", *TINY_SIM, "trainer.max_epochs=2", "trainer=ddp", "trainer.devices=2",
+            "trainer.accelerator=cpu", "callbacks.model_checkpoint.save_top_k=0", "hydra.run.dir=ddp"]
+    res = _uloc(tmp_path, *args)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "Starting with 2 processes" in res.stdout + res.stderr
+    assert res.stdout.count("[uloc] metrics:") == 1  # the worker prints and writes nothing
+    client = mlflow.MlflowClient(os.environ["MLFLOW_TRACKING_URI"])
+    runs = client.search_runs([e.experiment_id for e in client.search_experiments()])
+    assert len(runs) == 1 and runs[0].info.status == "FINISHED"
+    run_id = runs[0].info.run_id
+    assert len(_run_metrics(client, run_id, "train/loss")) == 2  # once per epoch, not per rank
+    assert len(_run_metrics(client, run_id, "test/rmse")) == 1
+
+    one = _uloc(tmp_path, "test", "ckpt_path=ddp/checkpoints/last.ckpt", "trainer.accelerator=cpu",
+                "trainer.enable_progress_bar=false", "logger=none", "hydra.run.dir=single")
+    assert one.returncode == 0, one.stderr[-3000:]
+    ddp = pd.read_csv(tmp_path / "ddp" / "predictions.csv")
+    single = pd.read_csv(tmp_path / "single" / "predictions.csv")
+    assert len(ddp) == len(single) and len(ddp) > 0
+    pd.testing.assert_frame_equal(ddp, single, check_exact=False, atol=1e-5)
+    import json
+
+    m_ddp = json.loads((tmp_path / "ddp" / "metrics.json").read_text())
+    m_one = json.loads((tmp_path / "single" / "metrics.json").read_text())
+    for key in ("test/rmse", "test/rmse/sim_test_0", "test/rmse/sim_test_1"):
+        assert m_ddp[key] == pytest.approx(m_one[key], rel=1e-5)
+
+
+def test_ddp_inside_a_local_multirun_is_refused(tmp_path):
+    res = _uloc(tmp_path, "fit", "-m", "model=gru", *TINY_SIM, "trainer=ddp", "trainer.accelerator=cpu",
+                "seed=0", "logger=none", "hydra.sweep.dir=sweep", timeout=300)
+    assert res.returncode == 1
+    lines = res.stderr.strip().splitlines()
+    assert lines[-1].startswith("uloc: error: trainer=ddp in a local multirun") and "Traceback" not in res.stderr
+
+
+@pytest.mark.slow
+def test_joblib_launcher_runs_seeds_in_parallel_and_aggregates(tmp_path):
+    res = _uloc(tmp_path, "fit", "-m", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", "seed=0,1",
+                "model=gru", *TINY_SIM, "hydra.sweep.dir=sweep")
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "is launching 2 jobs" in res.stdout + res.stderr
+    assert "seeds found 0,1" in res.stdout
+    logs = "".join((tmp_path / "sweep" / str(i) / "cli.log").read_text() for i in (0, 1))
+    assert logs.count("torch threads: 1 (2 cores / 2 joblib jobs)") == 2 or os.cpu_count() != 2
+    client = mlflow.MlflowClient(os.environ["MLFLOW_TRACKING_URI"])
+    runs = client.search_runs([e.experiment_id for e in client.search_experiments()])
+    children = [r for r in runs if r.data.tags.get("seed") in ("0", "1")]
+    sweep_id = (tmp_path / "sweep" / ".uloc_sweep_id").read_text().strip()
+    assert len(children) == 2 and {r.data.tags.get("sweep") for r in children} == {sweep_id}
+    assert all(r.info.status == "FINISHED" for r in runs)
