@@ -89,3 +89,57 @@ def test_baseline_cli_writes_metrics_and_mlflow(tmp_path):
     run = mlflow.search_runs(experiment_names=["uloc"], output_format="list")[0]
     assert run.data.tags["model"] == "go" and run.data.tags["task"] == "baseline" and run.info.status == "FINISHED"
     assert run.data.metrics["test/rmse"] == pytest.approx(out["test/rmse"])
+
+
+@pytest.mark.slow
+def test_fuse_takes_geometry_off_the_training_map(tmp_path):
+    """fuse: radius 0 -> every window geometric (the baseline's RMSE), a huge radius -> the
+    learner's, no well-posed window -> the learner's; the default rule lies in between and is
+    scored and logged like fit."""
+    import subprocess
+    import sys
+
+    from conftest import TINY_SIM
+
+    env = {k: v for k, v in os.environ.items() if k != "ULOC_DEBUG"}
+    data = [a for a in TINY_SIM if a.startswith("data")]
+
+    def uloc(*args):
+        res = subprocess.run([sys.executable, "-m", "uloc", *args], cwd=tmp_path, env=env, capture_output=True,
+                             text=True, timeout=600)
+        assert res.returncode == 0, res.stderr[-3000:]
+        return res
+
+    uloc("fit", "model=gru", *TINY_SIM, "hydra.run.dir=fit")
+    uloc("baseline", "method=multilateration", *data, "hydra.run.dir=geo")
+    learned = json.loads((tmp_path / "fit" / "metrics.json").read_text())
+    geo = json.loads((tmp_path / "geo" / "metrics.json").read_text())
+    out = {}
+    from uloc.tasks.fuse import fuse
+
+    for radius, frac in (("0", "0"), ("1e9", "0"), ("null", "0.95"), ("0", "1.01")):
+        cfg = compose_cfg(tmp_path / f"fuse_{radius}_{frac}", [
+            f"learned={tmp_path / 'fit' / 'predictions.csv'}", f"geometry={tmp_path / 'geo' / 'predictions.csv'}",
+            *data, f"data.root={tmp_path / 'fit' / 'sim_data'}", f"radius={radius}", f"min_heard_frac={frac}"], "fuse")
+        out[radius if frac != "1.01" else "never_posed"], _ = fuse(cfg)
+    assert out["0"]["fuse/frac_geometry"] == 1.0
+    assert out["0"]["test/rmse"] == pytest.approx(geo["test/rmse"], rel=1e-6)
+    assert out["1e9"]["fuse/frac_geometry"] == 0.0
+    assert out["1e9"]["test/rmse"] == pytest.approx(learned["test/rmse"], rel=1e-5)
+    assert 0.0 <= out["null"]["fuse/frac_geometry"] <= 1.0 and "test/rmse_G" in out["null"]
+    assert out["never_posed"]["fuse/frac_geometry"] == 0.0  # geometry only where well posed
+    client = mlflow.MlflowClient(os.environ["MLFLOW_TRACKING_URI"])
+    runs = client.search_runs([e.experiment_id for e in client.search_experiments()], "tags.task = 'fuse'")
+    assert len(runs) == 4 and {r.data.tags["model"] for r in runs} == {"gru+multilateration"}
+    assert (tmp_path / "fuse_null_0.95" / "out" / "metrics.json").is_file()
+
+
+def test_interpolate_gaps_moves_through_unsolved_steps():
+    from uloc.baselines.geometry import interpolate_gaps
+
+    t = np.arange(6, dtype=float)
+    p = np.array([[0, 0, 0], [1, 0, 0], [1, 0, 0], [1, 0, 0], [4, 2, 0], [4, 2, 0]], dtype=float)
+    solved = np.array([True, True, False, False, True, False])
+    out = interpolate_gaps(t, p, solved)
+    np.testing.assert_allclose(out[:, 0], [0, 1, 2, 3, 4, 4])
+    np.testing.assert_allclose(out[:, 1], [0, 0, 2 / 3, 4 / 3, 2, 2])

@@ -140,3 +140,16 @@ def test_configs_work_from_any_directory(tmp_path):
     res = run_cli(["fit", "--cfg", "job"], tmp_path)
     assert res.returncode == 0 and "_target_: uloc.data.mcd.MCDDataModule" in res.stdout
     assert not Path(tmp_path, "configs").exists()
+
+
+def test_rmse_results_with_one_test_sequence():
+    """torchmetrics returns 0-d tensors for one group: the per-sequence keys still appear."""
+    import torch
+
+    from uloc.metrics import GroupedRMSE
+    from uloc.models.module import rmse_results
+
+    metric = GroupedRMSE(1)
+    metric.update(torch.tensor([[3.0, 4.0, 0.0]]), torch.zeros(1, 3), torch.zeros(1, dtype=torch.long))
+    results, counts = rmse_results(metric.compute(), ["only"], "m")
+    assert results == {"test/rmse": 5.0, "test/rmse/only": 5.0} and counts == {"only": 1}

@@ -27,6 +27,8 @@ VERBS = {
                 "a checkpoint on a packed CSV: predict ckpt_path=<file.ckpt> input=<csv> [--stream]"),
     "export": ("uloc.tasks.export", "export",
                "TorchScript export of a checkpoint: export ckpt_path=<file.ckpt> out=<model.pt>"),
+    "fuse": ("uloc.tasks.fuse", "fuse",
+             "learned + geometry per window: fuse learned=<predictions.csv> geometry=<predictions.csv>"),
     "check-data": ("uloc.tasks.check_data", "check_data",
                    "data quality report: range consistency, anchor ID swaps, coverage, visibility"),
     "ingest": ("uloc.tasks.ingest", "ingest_task",

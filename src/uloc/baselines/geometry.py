@@ -95,3 +95,16 @@ def _hold(p: np.ndarray, solved: np.ndarray, full: np.ndarray | None = None) -> 
     if len(first):
         out[: first[0]] = out[first[0]]
     return out
+
+
+def interpolate_gaps(t: np.ndarray, p: np.ndarray, solved: np.ndarray) -> np.ndarray:
+    """Positions (T, 3) with the unsolved steps replaced by linear interpolation in time between
+    the solved steps around them (held before the first and after the last): a GO start that
+    moves through a stretch of < 3 anchors instead of standing still at its entry."""
+    idx = np.flatnonzero(solved)
+    if len(idx) < 2:
+        return p.copy()
+    out = p.copy()
+    for j in range(p.shape[1]):
+        out[:, j] = np.interp(t, t[idx], p[idx, j])
+    return out

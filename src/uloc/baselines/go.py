@@ -33,6 +33,9 @@ class GOConfig:
     window: int = 400  # steps per solve
     overlap: int = 50
     max_nfev: int = 20
+    # start of the steps multilateration could not solve (< 3 anchors): hold the last solved
+    # position, or interpolate linearly in time between the solved steps around them
+    init_gaps: str = "hold"
 
 
 def robust_weights(r: np.ndarray, loss: str, c: float) -> np.ndarray:

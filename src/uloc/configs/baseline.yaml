@@ -26,6 +26,7 @@ go:
   window: 400         # steps per sliding-window solve
   overlap: 50
   max_nfev: 20
+  init_gaps: hold     # hold | interpolate: GO's start where < 3 anchors are heard
 
 hydra:
   run:

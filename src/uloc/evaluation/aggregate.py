@@ -47,13 +47,13 @@ def current_sweep_id() -> str | None:
 
 def find_runs(client: mlflow.MlflowClient, experiment: str, filters: dict[str, str | None],
               seeds: list[int] | None = None) -> list:
-    """FINISHED ``fit`` and ``baseline`` runs matching the tag filters; per group and seed, the
+    """FINISHED ``fit``, ``baseline`` and ``fuse`` runs matching the tag filters; per group and seed, the
     latest run."""
     exp = client.get_experiment_by_name(experiment)
     if exp is None:
         return []
     runs = []
-    for task in ("fit", "baseline"):  # learned models and classical baselines side by side
+    for task in ("fit", "baseline", "fuse"):  # learned models, classical baselines, their fusion
         clauses = [f"tags.task = '{task}'", "attributes.status = 'FINISHED'"]
         for key, value in filters.items():
             if value is not None:

@@ -32,10 +32,12 @@ def rmse_results(out: dict, names: list[str], unit: str) -> tuple[dict[str, floa
     overall and per sequence with windows: the keys that ``fit``, ``test`` and ``baseline`` write."""
     scale = UNIT_SCALE[unit]
     results = {metric_key("test", unit): float(out["overall"]) * scale}
-    for name, value, count in zip(names, out["per_group"], out["count"], strict=True):
+    # torchmetrics squeezes one-element results to 0-d: one test sequence must still zip
+    per_group, counts = (torch.atleast_1d(torch.as_tensor(out[k])) for k in ("per_group", "count"))
+    for name, value, count in zip(names, per_group, counts, strict=True):
         if count > 0:
             results[metric_key("test", unit, name)] = float(value) * scale
-    return results, {name: int(c) for name, c in zip(names, out["count"], strict=True)}
+    return results, {name: int(c) for name, c in zip(names, counts, strict=True)}
 
 
 class UWBLocalizer(L.LightningModule):

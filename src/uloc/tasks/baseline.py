@@ -16,7 +16,7 @@ import torch
 from tqdm import tqdm
 
 from uloc.baselines.calibration import calibrate_anchors
-from uloc.baselines.geometry import multilaterate
+from uloc.baselines.geometry import interpolate_gaps, multilaterate
 from uloc.baselines.go import GOConfig, graph_optimize
 from uloc.errors import ULocError
 from uloc.metrics import GroupedRMSE
@@ -30,9 +30,14 @@ ANCHORS = ("surveyed", "calibrated")
 
 def _estimate(method, seq_t, ranges, anchors, scale, offset, go_cfg, desc):
     """Tag positions (T, tags, 3) in the anchors' frame."""
-    init = np.stack([multilaterate(ranges[:, k], anchors, scale, offset)[0] for k in range(ranges.shape[1])], axis=1)
+    solved = [multilaterate(ranges[:, k], anchors, scale, offset) for k in range(ranges.shape[1])]
+    init = np.stack([p for p, _ in solved], axis=1)
     if method == "multilateration":
         return init
+    if go_cfg.init_gaps == "interpolate":
+        init = np.stack([interpolate_gaps(seq_t, p, ok) for p, ok in solved], axis=1)
+    elif go_cfg.init_gaps != "hold":
+        raise ULocError(f"go.init_gaps={go_cfg.init_gaps}: choose hold or interpolate")
     bar = tqdm(total=None, desc=desc, unit="window", leave=False)
 
     def progress(i, n):

@@ -1,0 +1,148 @@
+"""``fuse``: a learned model and a geometric estimate combined per window, scored like ``fit``.
+
+    python -m uloc fuse learned=<fit run>/predictions.csv geometry=<baseline run>/predictions.csv data=mcd
+
+A learner that maps ranges to places cannot be right where it never trained; range geometry
+with known anchors (GO) is right there, but worse where the learner is good. The rule, using
+only what is known at run time (never the test labels):
+
+* take the geometric estimate for a window when it lies farther than ``radius`` from every
+  training position (the learner is off its map: it can only return a place it knows) and the
+  geometry is well posed there: in at least ``min_heard_frac`` of the window's rows some tag
+  hears ``heard_anchors`` or more anchors (with fewer, multilateration holds its last estimate
+  and GO drifts, so "off the map" may be GO's error, not the vehicle's position);
+* with a Gaussian head, optionally also when the learner's own σ (RMS over the axes of the
+  midpoint) exceeds ``sigma_max``;
+* otherwise the learner's.
+
+Both files must cover the same test windows (the ``predictions.csv`` that ``fit``/``test`` and
+``baseline`` write for one data config). The result is a run tagged ``model=<learned>+<geometry>``
+with the same metrics, files and MLflow logging as ``fit``, so ``report`` puts it in the table.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pandas as pd
+import torch
+
+from uloc.errors import ULocError
+from uloc.evaluation.scoring import distance_to_training
+from uloc.metrics import GroupedRMSE
+from uloc.models.module import rmse_results
+from uloc.tasks import common
+
+
+def _read(path: str, what: str) -> pd.DataFrame:
+    p = Path(path)
+    if not p.is_file():
+        raise ULocError(f"{what}={p}: file not found")
+    try:
+        frame = pd.read_csv(p)
+    except Exception as exc:
+        raise ULocError(f"{what}={p}: not a predictions CSV ({exc})") from None
+    if not {"sequence", "t"} <= set(frame.columns) or not any(c.startswith("pred_pt") for c in frame.columns):
+        raise ULocError(f"{what}={p}: expected the predictions.csv of fit/test/baseline (sequence, t, pred_pt...)")
+    return frame
+
+
+def _run_name(path: str, given: str | None, key: str) -> str:
+    """The name to tag with: ``given``, else the model name / baseline method from the run's
+    Hydra config next to the file, else the file's folder name."""
+    if given:
+        return str(given)
+    config = Path(path).parent / ".hydra" / "config.yaml"
+    if config.is_file():
+        from omegaconf import OmegaConf
+
+        value = OmegaConf.select(OmegaConf.load(config), key)
+        if value:
+            return str(value)
+    return Path(path).parent.name
+
+
+def _positions(frame: pd.DataFrame, dm, prefix: str) -> np.ndarray:
+    cols = [f"{prefix}_pt{tag}{ax}" for tag in dm.tag_index for ax in "xyz"[: dm.pos_dim]]
+    missing = [c for c in cols if c not in frame.columns]
+    if missing:
+        raise ULocError(f"predictions file lacks {', '.join(missing)} (another data.tags?)")
+    return frame[cols].to_numpy(np.float64)
+
+
+def well_posed(dm, heard_anchors: int) -> np.ndarray:
+    """Per test window: the fraction of its rows in which some tag hears >= ``heard_anchors``."""
+    split = dm.splits["test"]
+    a = dm.n_anchors
+    ranges = split.x[:, : dm.num_tags * a].reshape(len(split.x), dm.num_tags, a)
+    ok = ((ranges > 0).sum(axis=2) >= heard_anchors).any(axis=1)
+    rows = split.starts[:, None] + np.arange(dm.seq_len)
+    return ok[rows].mean(axis=1)
+
+
+def fuse_predictions(learned: pd.DataFrame, geometry: pd.DataFrame, dm, train_mid: np.ndarray,
+                     radius: float, sigma_max: float | None, posed: np.ndarray | None = None,
+                     min_heard_frac: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """(fused positions (N, O), mask of the windows that took the geometric estimate);
+    ``posed``: :func:`well_posed` per window."""
+    if len(learned) != len(geometry) or not (learned[["sequence", "t"]].values == geometry[["sequence", "t"]].values).all():
+        raise ULocError("learned and geometry predictions cover different test windows (same data config?)")
+    lp, gp = _positions(learned, dm, "pred"), _positions(geometry, dm, "pred")
+    off_map = distance_to_training(train_mid, dm.midpoints(gp)) > radius
+    use_geo = off_map if posed is None else off_map & (posed >= min_heard_frac)
+    if sigma_max is not None and any(c.startswith("std_pt") for c in learned.columns):
+        std = _positions(learned, dm, "std")
+        var_mid = (std.reshape(len(std), dm.num_tags, dm.pos_dim) ** 2).sum(1) / dm.num_tags**2
+        use_geo = use_geo | (np.sqrt(var_mid.mean(1)) > sigma_max)
+    return np.where(use_geo[:, None], gp, lp), use_geo
+
+
+def fuse(cfg):
+    common.quiet_known_warnings()
+    learned, geometry = _read(str(cfg.learned), "learned"), _read(str(cfg.geometry), "geometry")
+    dm = common.build_datamodule(cfg.data)
+    dm.set_scaler({"x_min": np.zeros(1), "x_span": np.ones(1), "y_min": np.zeros(1), "y_span": np.ones(1)})
+    dm.setup("test")
+    split = dm.splits["test"]
+    ends = split.starts + dm.seq_len - 1
+    names = np.asarray(split.names, dtype=object)[split.seq_ids]
+    if len(learned) != len(ends) or not (learned.sequence.values == names).all() \
+            or not np.allclose(learned.t.values, split.t[ends], atol=5e-4):
+        raise ULocError(f"learned={cfg.learned}: its windows differ from data={dm.name}'s test windows "
+                        "(the run used another data config)")
+    train_mid = dm.train_positions()
+    if train_mid is None:
+        raise ULocError("fuse needs the training sequences (their positions define the map)")
+    radius = float(cfg.radius if cfg.radius is not None else dm.coverage_radius or 10.0)
+    sigma_max = None if cfg.sigma_max is None else float(cfg.sigma_max)
+    posed = well_posed(dm, int(cfg.heard_anchors))
+    pred, use_geo = fuse_predictions(learned, geometry, dm, train_mid, radius, sigma_max, posed,
+                                     float(cfg.min_heard_frac))
+    target = split.y[ends]
+    predictions = {"seq": split.seq_ids, "end": ends, "pred": pred, "target": target}
+    metric = GroupedRMSE(len(split.names))
+    metric.update(torch.from_numpy(dm.midpoints(pred)), torch.from_numpy(dm.midpoints(target)),
+                  torch.from_numpy(split.seq_ids))
+    results, counts = rmse_results(metric.compute(), split.names, dm.unit)
+    extra = {"fuse/frac_geometry": float(use_geo.mean())}
+    for i, name in enumerate(split.names):
+        extra[f"fuse/frac_geometry/{name}"] = float(use_geo[split.seq_ids == i].mean())
+    name = (f"{_run_name(str(cfg.learned), cfg.learned_name, 'model.name')}+"
+            f"{_run_name(str(cfg.geometry), cfg.geometry_name, 'method')}")
+    runner = SimpleNamespace(test_results=results, test_predictions=predictions, test_names=list(split.names),
+                             test_counts=counts, hparams={"name": name})
+    loggers = common.build_loggers(cfg, common.run_tags(cfg, dm, name))
+    with common.run_state(cfg, loggers):
+        common.log_params(loggers, cfg)
+        for lg in loggers:
+            lg.log_metrics({**results, **extra})
+        print(f"[uloc] fused: geometry taken for {100 * extra['fuse/frac_geometry']:.1f} % of the windows "
+              f"(off the training map by > {radius:g} m with >= {cfg.heard_anchors} anchors heard in >= "
+              f"{100 * float(cfg.min_heard_frac):g} % of the rows" + (f", or learner σ > {sigma_max:g} m" if sigma_max else "")
+              + ")", flush=True)
+        metrics = common.finish_test(cfg, runner, dm, loggers, extra)
+        for lg in loggers:
+            lg.finalize("success")
+    return metrics, {"datamodule": dm, "predictions": predictions}
