@@ -145,12 +145,17 @@ class UWBLocalizer(L.LightningModule):
         o = self.hparams.output_dim
         return out[..., :o], F.softplus(out[..., o:]) + 1e-6
 
+    def unscale_output(self, out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Network output (..., O or 2O) -> positions in metres and the calibrated standard
+        deviations (or None), with the scaler and variance factor stored in the model."""
+        mean, var = self.split_output(out)
+        return self.unscale_y(mean), None if var is None else (var * self.var_scale).sqrt() * self.y_span
+
     @torch.no_grad()
     def predict_positions(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Unscaled inputs (B, S, input_dim) -> positions (B, S, output_dim) in metres and the
-        predicted standard deviations (or None), with the scaler stored in the model."""
-        mean, var = self.split_output(self.net(self.scale_x(x)))
-        return self.unscale_y(mean), None if var is None else (var * self.var_scale).sqrt() * self.y_span
+        predicted standard deviations (or None)."""
+        return self.unscale_output(self.net(self.scale_x(x)))
 
     def training_step(self, batch, batch_idx):
         pred, var = self.split_output(self(batch["x"]))

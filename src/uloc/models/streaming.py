@@ -36,13 +36,6 @@ from uloc.models.mamba.localizer import MambaLocalizer
 STREAM_MODES = ("window", "recurrent")
 
 
-def _unscaled(module, out: torch.Tensor):
-    """Network outputs (..., O or 2O) -> (positions in metres, std or None)."""
-    mean, var = module.split_output(out)
-    std = None if var is None else (var * module.var_scale).sqrt() * module.y_span
-    return module.unscale_y(mean), std
-
-
 def _mamba_advance(module):
     """The whole per-row step as one function of tensors (so torch.compile makes it one graph):
     (unscaled row (D,), states, keep (K, 1) or None, pos (K, d_model) or None) -> (positions
@@ -56,7 +49,7 @@ def _mamba_advance(module):
         if keep is not None:
             states = [(hs * keep[:, :, None], conv * keep[:, :, None]) for hs, conv in states]
         h, states = net.mamba.step(h.expand(len(states[0][0]), -1), states)
-        return (*_unscaled(module, net.head(torch.relu(h))), states)
+        return (*module.unscale_output(net.head(torch.relu(h))), states)
 
     return advance
 
@@ -153,7 +146,7 @@ class RollingStream(_Stream):
         if len(self.rows) < self.seq_len:
             return None
         window = torch.stack(list(self.rows))[None]  # (1, S, D)
-        return _unscaled(self.module, self._call(self.module.net, window)[0, -1])
+        return self.module.unscale_output(self._call(self.module.net, window)[0, -1])
 
 
 def make_stream(module, seq_len: int | None = None, mode: str = "window", compile: bool = False) -> _Stream:

@@ -297,18 +297,20 @@ def write_predictions(path: Path, model: UWBLocalizer, dm: UWBDataModule) -> Pat
         return None
     split = dm.splits["test"]
     names = np.asarray(split.names, dtype=object)
-    axes = "xyz"[: dm.pos_dim]
     frame = {"sequence": names[pred["seq"]], "t": split.t[pred["end"]]}
-    columns = [("pred", pred["pred"]), ("label", pred["target"])]
+    frame.update(position_columns(dm, "pred", pred["pred"]))
+    frame.update(position_columns(dm, "label", pred["target"]))
     if "var" in pred:
-        columns.append(("std", np.sqrt(pred["var"])))
-    for which, values in columns:
-        values = values.reshape(len(values), dm.num_tags, dm.pos_dim)
-        for k, tag in enumerate(dm.tag_index):
-            for j, ax in enumerate(axes):
-                frame[f"{which}_pt{tag}{ax}"] = values[:, k, j]
+        frame.update(position_columns(dm, "std", np.sqrt(pred["var"])))
     pd.DataFrame(frame).to_csv(path, index=False, float_format="%.6f")
     return path
+
+
+def position_columns(dm: UWBDataModule, prefix: str, values: np.ndarray) -> dict[str, np.ndarray]:
+    """(N, num_tags * pos_dim) -> {``<prefix>_pt<tag><axis>``: (N,)}, the predictions files' columns."""
+    values = values.reshape(len(values), dm.num_tags, dm.pos_dim)
+    return {f"{prefix}_pt{tag}{ax}": values[:, k, j]
+            for k, tag in enumerate(dm.tag_index) for j, ax in enumerate("xyz"[: dm.pos_dim])}
 
 
 #: table columns: (heading, metric key prefix)

@@ -28,11 +28,11 @@ log = logging.getLogger("uloc")
 
 
 def _columns(dm, prefix: str, values: np.ndarray) -> dict[str, np.ndarray]:
-    axes = "xyz"[: dm.pos_dim]
-    values = values.reshape(len(values), dm.num_tags, dm.pos_dim)
-    out = {f"{prefix}_pt{tag}{ax}": values[:, k, j] for k, tag in enumerate(dm.tag_index) for j, ax in enumerate(axes)}
+    """The tags' columns as in ``predictions.csv``, plus the midpoint for predicted positions."""
+    out = common.position_columns(dm, prefix, values)
     if dm.num_tags > 1 and prefix == "pred":
-        out.update({f"pred_mid{ax}": values[:, :, j].mean(axis=1) for j, ax in enumerate(axes)})
+        mid = dm.midpoints(values)
+        out.update({f"pred_mid{ax}": mid[:, j] for j, ax in enumerate("xyz"[: dm.pos_dim])})
     return out
 
 
