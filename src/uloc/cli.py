@@ -26,7 +26,7 @@ VERBS = {
     "predict": ("uloc.tasks.predict", "predict",
                 "a checkpoint on a packed CSV: predict ckpt_path=<file.ckpt> input=<csv> [--stream]"),
     "export": ("uloc.tasks.export", "export",
-               "TorchScript export of a checkpoint: export ckpt_path=<file.ckpt> out=<model.pt>"),
+               "a deployable model file: export ckpt_path=<file.ckpt> [format=export|torchscript]"),
     "fuse": ("uloc.tasks.fuse", "fuse",
              "learned + geometry per window: fuse learned=<predictions.csv> geometry=<predictions.csv>"),
     "check-data": ("uloc.tasks.check_data", "check_data",

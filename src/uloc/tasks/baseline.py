@@ -9,18 +9,14 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import fields
-from types import SimpleNamespace
 
 import numpy as np
-import torch
 from tqdm import tqdm
 
 from uloc.baselines.calibration import calibrate_anchors
 from uloc.baselines.geometry import interpolate_gaps, multilaterate
 from uloc.baselines.go import GOConfig, graph_optimize
 from uloc.errors import ULocError
-from uloc.metrics import GroupedRMSE
-from uloc.models.module import rmse_results
 from uloc.tasks import common
 
 log = logging.getLogger("uloc")
@@ -109,21 +105,8 @@ def baseline(cfg):
     print(f"[uloc] {method} ({which} anchors): {elapsed:.1f} s for {len(split.t):,} steps", flush=True)
 
     predictions = {"seq": split.seq_ids, "end": ends, "pred": pred[ends], "target": split.y[ends]}
-    metric = GroupedRMSE(len(split.names))
-    mid = lambda a: torch.from_numpy(dm.midpoints(a))  # noqa: E731
-    metric.update(mid(predictions["pred"]), mid(predictions["target"]), torch.from_numpy(split.seq_ids))
-    results, counts = rmse_results(metric.compute(), split.names, dm.unit)
-    runner = SimpleNamespace(test_results=results, test_predictions=predictions, test_names=list(split.names),
-                             test_counts=counts, hparams={"name": method})
     tags = common.run_tags(cfg, dm, method)
     tags["anchors"] = which
-    loggers = common.build_loggers(cfg, tags)
-    with common.run_state(cfg, loggers):
-        common.log_params(loggers, cfg)
-        extra["baseline/seconds"] = elapsed
-        for lg in loggers:
-            lg.log_metrics({**results, **extra})
-        metrics = common.finish_test(cfg, runner, dm, loggers, extra)
-        for lg in loggers:
-            lg.finalize("success")
+    extra["baseline/seconds"] = elapsed
+    metrics = common.finish_estimates(cfg, dm, predictions, method, tags, extra)
     return metrics, {"datamodule": dm, "predictions": predictions}

@@ -422,6 +422,34 @@ def finish_test(cfg, model: UWBLocalizer, dm: UWBDataModule, loggers, extra: dic
     return metrics
 
 
+def finish_estimates(cfg, dm: UWBDataModule, predictions: dict[str, np.ndarray], name: str,
+                     tags: dict[str, str], extra: dict[str, float]) -> dict:
+    """Score window estimates made outside Lightning (baselines, fusion) as ``test`` scores a
+    model: the per-sequence RMSE, then :func:`finish_test`'s files, table and MLflow run.
+    ``predictions``: ``seq``, ``end``, ``pred``, ``target`` per test window (metres)."""
+    from types import SimpleNamespace
+
+    from uloc.metrics import GroupedRMSE
+    from uloc.models.module import rmse_results
+
+    split = dm.splits["test"]
+    metric = GroupedRMSE(len(split.names))
+    metric.update(torch.from_numpy(dm.midpoints(predictions["pred"])),
+                  torch.from_numpy(dm.midpoints(predictions["target"])), torch.as_tensor(predictions["seq"]))
+    results, counts = rmse_results(metric.compute(), split.names, dm.unit)
+    runner = SimpleNamespace(test_results=results, test_predictions=predictions, test_names=list(split.names),
+                             test_counts=counts, hparams={"name": name})
+    loggers = build_loggers(cfg, tags)
+    with run_state(cfg, loggers):
+        log_params(loggers, cfg)
+        for lg in loggers:
+            lg.log_metrics({**results, **extra})
+        metrics = finish_test(cfg, runner, dm, loggers, extra)
+        for lg in loggers:
+            lg.finalize("success")
+    return metrics
+
+
 @contextlib.contextmanager
 def run_state(cfg, loggers):
     """Mark the MLflow run FAILED when the body raises, KILLED on Ctrl-C/SIGTERM (Lightning turns

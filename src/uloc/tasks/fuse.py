@@ -23,16 +23,12 @@ with the same metrics, files and MLflow logging as ``fit``, so ``report`` puts i
 from __future__ import annotations
 
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 import pandas as pd
-import torch
 
 from uloc.errors import ULocError
 from uloc.evaluation.scoring import distance_to_training
-from uloc.metrics import GroupedRMSE
-from uloc.models.module import rmse_results
 from uloc.tasks import common
 
 
@@ -122,27 +118,14 @@ def fuse(cfg):
                                      float(cfg.min_heard_frac))
     target = split.y[ends]
     predictions = {"seq": split.seq_ids, "end": ends, "pred": pred, "target": target}
-    metric = GroupedRMSE(len(split.names))
-    metric.update(torch.from_numpy(dm.midpoints(pred)), torch.from_numpy(dm.midpoints(target)),
-                  torch.from_numpy(split.seq_ids))
-    results, counts = rmse_results(metric.compute(), split.names, dm.unit)
     extra = {"fuse/frac_geometry": float(use_geo.mean())}
     for i, name in enumerate(split.names):
         extra[f"fuse/frac_geometry/{name}"] = float(use_geo[split.seq_ids == i].mean())
     name = (f"{_run_name(str(cfg.learned), cfg.learned_name, 'model.name')}+"
             f"{_run_name(str(cfg.geometry), cfg.geometry_name, 'method')}")
-    runner = SimpleNamespace(test_results=results, test_predictions=predictions, test_names=list(split.names),
-                             test_counts=counts, hparams={"name": name})
-    loggers = common.build_loggers(cfg, common.run_tags(cfg, dm, name))
-    with common.run_state(cfg, loggers):
-        common.log_params(loggers, cfg)
-        for lg in loggers:
-            lg.log_metrics({**results, **extra})
-        print(f"[uloc] fused: geometry taken for {100 * extra['fuse/frac_geometry']:.1f} % of the windows "
-              f"(off the training map by > {radius:g} m with >= {cfg.heard_anchors} anchors heard in >= "
-              f"{100 * float(cfg.min_heard_frac):g} % of the rows" + (f", or learner σ > {sigma_max:g} m" if sigma_max else "")
-              + ")", flush=True)
-        metrics = common.finish_test(cfg, runner, dm, loggers, extra)
-        for lg in loggers:
-            lg.finalize("success")
+    print(f"[uloc] fused: geometry taken for {100 * extra['fuse/frac_geometry']:.1f} % of the windows "
+          f"(off the training map by > {radius:g} m with >= {cfg.heard_anchors} anchors heard in >= "
+          f"{100 * float(cfg.min_heard_frac):g} % of the rows" + (f", or learner σ > {sigma_max:g} m" if sigma_max else "")
+          + ")", flush=True)
+    metrics = common.finish_estimates(cfg, dm, predictions, name, common.run_tags(cfg, dm, name), extra)
     return metrics, {"datamodule": dm, "predictions": predictions}
