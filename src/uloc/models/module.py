@@ -12,13 +12,17 @@ import torch.nn.functional as F
 from torch import nn
 
 from uloc.metrics import GroupedRMSE, position_of_interest
-from uloc.utils import build_network
+from uloc.models.augment import RangeAugment
+from uloc.utils import ULocError, build_network
 
 log = logging.getLogger(__name__)
 
 UNIT_SCALE = {"m": 1.0, "cm": 100.0}
 #: ``point``: the paper's regression; ``gaussian``: a mean and a per-axis variance per tag
 HEADS = ("point", "gaussian")
+#: ``constant``: Adam at ``lr`` (the paper); ``cosine``: cosine decay per epoch from ``lr`` to
+#: ``lr / 100`` at ``trainer.max_epochs``
+LR_SCHEDULES = ("constant", "cosine")
 
 
 def metric_key(stage: str, unit: str, sequence: str | None = None) -> str:
@@ -72,6 +76,9 @@ class UWBLocalizer(L.LightningModule):
         compile: bool = False,
         head: str = "point",
         warmup_epochs: int = 1,
+        augment: dict | None = None,
+        range_inputs: int | None = None,
+        lr_schedule: str = "constant",
     ):
         super().__init__()
         if head not in HEADS:
@@ -82,6 +89,11 @@ class UWBLocalizer(L.LightningModule):
             raise ValueError(f"unit must be one of {list(UNIT_SCALE)}, got {unit!r}")
         if num_tags * pos_dim != output_dim:
             raise ValueError(f"output_dim {output_dim} != num_tags {num_tags} * pos_dim {pos_dim}")
+        if lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"lr_schedule must be one of {'|'.join(LR_SCHEDULES)}, got {lr_schedule!r}")
+        self.augment = RangeAugment.from_options(augment)
+        if range_inputs is not None and not 0 < range_inputs <= input_dim:
+            raise ValueError(f"range_inputs must be in 1..{input_dim}, got {range_inputs}")
         self.save_hyperparameters(logger=False)
         self.net = build_network(net, input_dim=input_dim, output_dim=output_dim * (2 if head == "gaussian" else 1))
         self.register_buffer("x_min", torch.zeros(input_dim))
@@ -157,8 +169,16 @@ class UWBLocalizer(L.LightningModule):
         predicted standard deviations (or None)."""
         return self.unscale_output(self.net(self.scale_x(x)))
 
+    def augmented(self, x: torch.Tensor) -> torch.Tensor:
+        """A training batch (scaled) with ``augment`` applied to its ranges in metres."""
+        if not self.augment.active:
+            return x
+        n = self.hparams.range_inputs or self.hparams.input_dim
+        raw = x * self.x_span + self.x_min
+        return self.scale_x(self.augment(raw, n, floor=self.x_min))
+
     def training_step(self, batch, batch_idx):
-        pred, var = self.split_output(self(batch["x"]))
+        pred, var = self.split_output(self(self.augmented(batch["x"])))
         if var is not None and self.current_epoch >= self.hparams.warmup_epochs:
             loss = F.gaussian_nll_loss(pred, batch["y"], var)
         else:
@@ -272,7 +292,14 @@ class UWBLocalizer(L.LightningModule):
         # the fused kernel (CPU and CUDA) is ~3x faster than the per-tensor loop here
         fused = all(p.dtype in (torch.float32, torch.float64) and p.device.type in ("cpu", "cuda")
                     for g in groups for p in g["params"])
-        return torch.optim.Adam(groups, lr=self.hparams.lr, fused=fused or None)
+        optimizer = torch.optim.Adam(groups, lr=self.hparams.lr, fused=fused or None)
+        if self.hparams.lr_schedule == "constant":
+            return optimizer
+        epochs = self.trainer.max_epochs
+        if epochs is None or epochs < 1:
+            raise ULocError(f"model.lr_schedule=cosine needs trainer.max_epochs >= 1, got {epochs}")
+        schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=epochs, eta_min=self.hparams.lr / 100)
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": schedule, "interval": "epoch"}}
 
 
 def count_parameters(module: nn.Module) -> str:

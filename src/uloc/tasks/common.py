@@ -104,8 +104,10 @@ def build_module(model_cfg: DictConfig, dm: UWBDataModule) -> UWBLocalizer:
         raise ULocError(f"model._target_ {target} is not a UWBLocalizer")
     check_option_types(cls, kwargs, "model")
     try:
+        n_anchors = getattr(dm, "n_anchors", None)
         model = cls(input_dim=dm.input_dim, output_dim=dm.output_dim, num_tags=dm.num_tags,
-                    pos_dim=dm.pos_dim, unit=dm.unit, **kwargs)
+                    pos_dim=dm.pos_dim, unit=dm.unit,
+                    range_inputs=dm.num_tags * n_anchors if n_anchors else None, **kwargs)
     except (TypeError, ValueError) as exc:
         raise ULocError(f"model ({kwargs.get('name', target)}): {exc}") from None
     model.set_scaler(dm.scaler_state())

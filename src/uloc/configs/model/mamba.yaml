@@ -13,6 +13,7 @@ net:
   pos_embedding: learned  # learned (the paper) | none (exact streaming at any length)
   scan: fast              # fast (hand-written backward) | compiled (its kernels torch.compiled on their own) | ref (plain loop, autograd)
 lr: 1.0e-3
+lr_schedule: constant     # constant (the paper) | cosine (per epoch, to lr/100 at trainer.max_epochs)
 weight_decay: 0.0         # A_log and D never get weight decay
 # torch.compile the network (inductor fuses the scan loops into C++ kernels on CPU, Triton on
 # CUDA); falls back to eager with a warning where compiling is impossible. The first steps of a
@@ -20,3 +21,10 @@ weight_decay: 0.0         # A_log and D never get weight decay
 compile: true
 head: point               # point | gaussian (mean + per-axis variance, Gaussian NLL; see README)
 warmup_epochs: 1          # gaussian: epochs of MSE on the mean before the NLL
+# training-only augmentation of the range inputs (uloc.models.augment; 0 = off): per heard range,
+# drop probability, Gaussian noise std (m), NLOS probability and maximum positive bias (m)
+augment:
+  range_dropout: 0.0
+  range_noise: 0.0
+  nlos_prob: 0.0
+  nlos_bias: 0.0

@@ -1,0 +1,110 @@
+"""Training recipes: range augmentation (what it changes, what it leaves alone, where it runs)
+and the learning-rate schedule."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from conftest import TINY_SIM, compose_cfg
+
+from uloc.models.augment import RangeAugment
+from uloc.tasks import fit
+from uloc.utils import ULocError
+
+
+def ranges(batch=64, steps=20, n=8, seed=12345):  # not the global seed: independent draws
+    g = torch.Generator().manual_seed(seed)
+    r = torch.rand(batch, steps, n, generator=g) * 40 + 1
+    r[torch.rand(batch, steps, n, generator=g) < 0.3] = 0.0  # not heard
+    return r
+
+
+def test_off_by_default_and_options_checked():
+    assert not RangeAugment().active and not RangeAugment.from_options({}).active
+    with pytest.raises(ValueError, match="unknown augment"):
+        RangeAugment.from_options({"dropout": 0.1})
+    with pytest.raises(ValueError, match="range_dropout"):
+        RangeAugment(range_dropout=1.0)
+    with pytest.raises(ValueError, match="range_noise"):
+        RangeAugment(range_noise=-0.1)
+
+
+def test_dropout_only_drops_heard_ranges_at_the_rate():
+    torch.manual_seed(0)
+    x = ranges()
+    out = RangeAugment(range_dropout=0.2)(x, 8)
+    heard = x > 0
+    assert torch.equal(out[~heard], x[~heard])  # unheard stay unheard
+    dropped = heard & (out == 0)
+    assert torch.equal(out[heard & ~dropped], x[heard & ~dropped])  # the rest untouched
+    assert dropped.sum() / heard.sum() == pytest.approx(0.2, abs=0.02)
+
+
+def test_noise_and_nlos_bias_on_heard_ranges_only():
+    torch.manual_seed(0)
+    x = ranges()
+    heard = x > 0
+    noisy = RangeAugment(range_noise=0.5)(x, 8)
+    assert torch.equal(noisy[~heard], x[~heard]) and bool((noisy[heard] > 0).all())
+    assert (noisy - x)[heard].std().item() == pytest.approx(0.5, rel=0.05)
+    biased = RangeAugment(nlos_prob=0.1, nlos_bias=4.0)(x, 8)
+    d = (biased - x)[heard]
+    assert bool((d >= 0).all()) and bool((d <= 4.0).all())
+    assert (d > 0).float().mean().item() == pytest.approx(0.1, abs=0.02)
+    assert torch.equal(biased[~heard], x[~heard])
+
+
+def test_only_range_columns_change_and_power_follows_a_drop():
+    torch.manual_seed(0)
+    n = 4
+    r = ranges(n=n)
+    fps, rss = torch.full_like(r, -80.0), torch.full_like(r, -78.0)
+    x = torch.cat([r, fps, rss], dim=-1)
+    floor = torch.cat([torch.zeros(n), torch.full((n,), -200.0), torch.full((n,), -200.0)])
+    out = RangeAugment(range_dropout=0.3, range_noise=0.2)(x, n, floor=floor)
+    dropped = (r > 0) & (out[..., :n] == 0)
+    assert dropped.any()
+    for k in (1, 2):  # fps, rss of dropped ranges at the "not heard" level; the others unchanged
+        p = out[..., k * n:(k + 1) * n]
+        assert bool((p[dropped] == -200).all()) and torch.equal(p[~dropped], x[..., k * n:(k + 1) * n][~dropped])
+    assert torch.equal(x[..., :n], r)  # the input batch is not modified in place
+
+
+def test_fit_with_augmentation_trains_and_never_augments_evaluation(tmp_path, monkeypatch):
+    calls = []
+    original = RangeAugment.__call__
+
+    def spy(self, x, n, floor=None):
+        calls.append(n)
+        return original(self, x, n, floor)
+
+    monkeypatch.setattr(RangeAugment, "__call__", spy)
+    cfg = compose_cfg(tmp_path, ["model=gru", *TINY_SIM, "logger=none", "model.augment.range_dropout=0.1",
+                                 "model.augment.range_noise=0.2"])
+    metrics, objects = fit(cfg)
+    model = objects["model"]
+    assert len(calls) == objects["trainer"].global_step > 0  # once per training batch, never in val/test
+    assert set(calls) == {model.hparams.range_inputs} and model.hparams.range_inputs == model.hparams.input_dim
+    assert metrics["test/rmse"] == metrics["test/rmse"]
+
+
+def test_bad_augment_option_is_one_clear_error(tmp_path):
+    cfg = compose_cfg(tmp_path, ["model=gru", *TINY_SIM, "logger=none", "model.augment.range_dropout=1.5"])
+    with pytest.raises(ULocError, match="range_dropout"):
+        fit(cfg)
+
+
+@pytest.mark.parametrize("schedule", ["constant", "cosine"])
+def test_lr_schedule(tmp_path, schedule):
+    cfg = compose_cfg(tmp_path, ["model=gru", *TINY_SIM, "logger=none", "trainer.max_epochs=3",
+                                 f"model.lr_schedule={schedule}", "model.lr=0.002"])
+    _, objects = fit(cfg)
+    lr = objects["trainer"].optimizers[0].param_groups[0]["lr"]
+    assert lr == pytest.approx(0.002 if schedule == "constant" else 0.002 / 100)
+
+
+def test_cosine_needs_a_finite_schedule(tmp_path):
+    cfg = compose_cfg(tmp_path, ["model=gru", *TINY_SIM, "logger=none", "trainer.max_epochs=-1",
+                                 "+trainer.max_steps=2", "model.lr_schedule=cosine"])
+    with pytest.raises(ULocError, match="max_epochs"):
+        fit(cfg)
