@@ -12,7 +12,7 @@ from conftest import compose_cfg
 
 from uloc.baselines.calibration import calibrate_anchors
 from uloc.baselines.geometry import multilaterate
-from uloc.baselines.go import GOConfig, graph_optimize
+from uloc.baselines.go import GOConfig, GroundMap, graph_optimize
 from uloc.data.sim import SimConfig, sim_anchors, sim_sequence
 
 
@@ -40,6 +40,45 @@ def test_go_recovers_trajectory_within_noise():
     assert err < rmse_mid(init, pos)  # the motion prior and lever help
     lever = np.linalg.norm(est[:, 0] - est[:, 1], axis=1)
     assert abs(np.median(lever) - 0.8) < 0.05
+
+
+def few_anchor_stretch(ranges, start, stop, keep):
+    """ranges with only the anchors in ``keep`` heard during steps start..stop."""
+    out = ranges.copy()
+    drop = np.setdiff1d(np.arange(ranges.shape[2]), keep)
+    out[start:stop, :, drop[:, None]] = 0.0
+    return out
+
+
+def test_height_and_speed_priors_help_where_few_anchors_are_heard():
+    _, anchors, t, pos, ranges = simulate(rows=800, seed=4)
+    heard = (ranges > 0).any(1).sum(0)  # per anchor: steps heard
+    keep = np.argsort(heard)[-2:]  # the two most-heard anchors stay
+    few = few_anchor_stretch(ranges, 300, 500, keep)
+    init = np.stack([multilaterate(few[:, k], anchors)[0] for k in range(2)], 1)
+    ground = GroundMap(pos)  # the prior map: here the true path itself
+    plain = graph_optimize(t, few, anchors, init)
+    height = graph_optimize(t, few, anchors, init, cfg=GOConfig(sigma_height=0.5), ground=ground)
+    both = graph_optimize(t, few, anchors, init, cfg=GOConfig(sigma_height=0.5, sigma_speed=5.0), ground=ground)
+    stretch = slice(300, 500)
+    e_plain, e_height, e_both = (rmse_mid(e[stretch], pos[stretch]) for e in (plain, height, both))
+    assert e_height < 0.7 * e_plain, (e_height, e_plain)
+    assert e_both < e_plain, (e_both, e_plain)
+    # where every anchor is heard the priors cost (almost) nothing
+    rest = slice(0, 300)
+    assert rmse_mid(both[rest], pos[rest]) < rmse_mid(plain[rest], pos[rest]) + 0.05
+    with pytest.raises(ValueError, match="ground"):
+        graph_optimize(t, few, anchors, init, cfg=GOConfig(sigma_height=0.5))
+    # a map that covers none of the path has no height to give: the same solution as without
+    far = GroundMap(pos + np.array([1e4, 0, 0]), max_distance=10.0)
+    off_map = graph_optimize(t, few, anchors, init, cfg=GOConfig(sigma_height=0.5), ground=far)
+    np.testing.assert_allclose(off_map, plain, atol=0.01)  # solver tolerance; the prior moves it metres
+
+
+def test_ground_map_is_the_nearest_training_height_on_the_map_only():
+    ground = GroundMap(np.array([[0.0, 0, 1], [10, 0, 5], [np.nan, 0, 0]]), max_distance=10.0)
+    np.testing.assert_allclose(ground(np.array([[1.0, 1], [9, -2], [100, 0]])), [1, 5, np.nan])
+    assert GroundMap(np.array([[0.0, 0, 1]]), max_distance=None)(np.array([[500.0, 0]]))[0] == 1
 
 
 def test_robust_loss_beats_least_squares_with_nlos():

@@ -36,6 +36,14 @@ class GOConfig:
     # start of the steps multilateration could not solve (< 3 anchors): hold the last solved
     # position, or interpolate linearly in time between the solved steps around them
     init_gaps: str = "hold"
+    # optional priors for stretches with fewer than 3-4 anchors heard (None: off):
+    # height: each tag's z near the ground height of the prior map at its xy (the z of the nearest
+    # training position), whitened by sigma_height m; with anchors at similar heights z is the
+    # worst-determined coordinate, and with 2 anchors it removes the circle of solutions
+    sigma_height: float | None = None
+    # speed: a zero-velocity prior of sigma_speed m/s on each step, so that a long outage
+    # (1-2 anchors for seconds) holds the position instead of extrapolating the velocity
+    sigma_speed: float | None = None
 
 
 def robust_weights(r: np.ndarray, loss: str, c: float) -> np.ndarray:
@@ -56,10 +64,15 @@ def _range_residuals(P, ranges, anchors, scale, offset, cfg: GOConfig):
     return ((scale * dist + offset - ranges)[heard]) / cfg.sigma_range
 
 
-def _residuals(x, t, ranges, anchors, scale, offset, cfg: GOConfig, n_tags: int, sqrt_w):
+def _residuals(x, t, ranges, anchors, scale, offset, cfg: GOConfig, n_tags: int, sqrt_w, z_ground=None):
     T = len(t)
     P = x.reshape(T, n_tags, 3)
     res = [_range_residuals(P, ranges, anchors, scale, offset, cfg) * sqrt_w]
+    if z_ground is not None:  # no factor (a zero residual) where the map has no ground height
+        on_map = np.isfinite(z_ground)
+        res.append(np.where(on_map, (P[..., 2] - np.where(on_map, z_ground, 0.0)) / cfg.sigma_height, 0.0).ravel())
+    if cfg.sigma_speed is not None and T >= 2:
+        res.append(((P[1:] - P[:-1]) / np.diff(t)[:, None, None] / cfg.sigma_speed).ravel())
     if n_tags == 2 and cfg.lever is not None:
         res.append((np.linalg.norm(P[:, 0] - P[:, 1], axis=-1) - cfg.lever) / cfg.sigma_lever)
     if T >= 3:
@@ -80,6 +93,19 @@ def _sparsity(T, ranges, n_tags, cfg: GOConfig):
         rows += [r] * 3
         cols += [base, base + 1, base + 2]
         r += 1
+    if cfg.sigma_height is not None:  # one row per (step, tag): its z
+        for t in range(T):
+            for k in range(n_tags):
+                rows.append(r)
+                cols.append((t * n_tags + k) * 3 + 2)
+                r += 1
+    if cfg.sigma_speed is not None and T >= 2:  # one row per (step pair, tag, axis)
+        for t in range(T - 1):
+            for k in range(n_tags):
+                for i in range(3):
+                    rows += [r] * 2
+                    cols += [((t + j) * n_tags + k) * 3 + i for j in range(2)]
+                    r += 1
     if n_tags == 2 and cfg.lever is not None:
         for t in range(T):
             rows += [r] * 6
@@ -95,25 +121,31 @@ def _sparsity(T, ranges, n_tags, cfg: GOConfig):
     return sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(r, T * n_tags * 3))
 
 
-def solve_window(t, ranges, anchors, x0, scale, offset, cfg: GOConfig):
+def solve_window(t, ranges, anchors, x0, scale, offset, cfg: GOConfig, ground=None):
     T, n_tags = ranges.shape[:2]
+    if cfg.sigma_height is not None and ground is None:
+        raise ValueError("go.sigma_height needs a ground height map (training positions)")
     sparsity = _sparsity(T, ranges, n_tags, cfg)
     x = x0.ravel().astype(float)
-    rounds = 1 if cfg.loss == "linear" else cfg.irls_iters
+    rounds = 1 if cfg.loss == "linear" and cfg.sigma_height is None else cfg.irls_iters
     for _ in range(rounds):
-        r = _range_residuals(x.reshape(T, n_tags, 3), ranges, anchors, scale, offset, cfg)
+        P = x.reshape(T, n_tags, 3)
+        r = _range_residuals(P, ranges, anchors, scale, offset, cfg)
         sqrt_w = np.sqrt(robust_weights(r, cfg.loss, cfg.f_scale))
+        # the ground height under the current estimate, held fixed within a round
+        z_ground = None if cfg.sigma_height is None else ground(P[..., :2].reshape(-1, 2)).reshape(T, n_tags)
         x = least_squares(
-            _residuals, x, args=(t, ranges, anchors, scale, offset, cfg, n_tags, sqrt_w),
+            _residuals, x, args=(t, ranges, anchors, scale, offset, cfg, n_tags, sqrt_w, z_ground),
             jac_sparsity=sparsity, method="trf", tr_solver="lsmr", max_nfev=cfg.max_nfev, x_scale="jac",
         ).x
     return x.reshape(T, n_tags, 3)
 
 
 def graph_optimize(t, ranges, anchors, init, scale=None, offset=None, cfg: GOConfig | None = None,
-                   progress=None) -> np.ndarray:
+                   progress=None, ground=None) -> np.ndarray:
     """Tag positions (T, tags, 3) from ranges (T, tags, A); init (T, tags, 3), e.g. from
-    multilateration. Windows are solved in order, each starting from the previous one's overlap."""
+    multilateration. Windows are solved in order, each starting from the previous one's overlap.
+    ``ground``: xy (M, 2) -> ground z (M,) for ``cfg.sigma_height`` (see :class:`GroundMap`)."""
     cfg = cfg or GOConfig()
     T = len(t)
     A = anchors.shape[0]
@@ -124,7 +156,30 @@ def graph_optimize(t, ranges, anchors, init, scale=None, offset=None, cfg: GOCon
     starts = list(range(0, max(T - cfg.overlap, 1), step))
     for i, s in enumerate(starts):
         e = min(s + cfg.window, T)
-        out[s:e] = solve_window(t[s:e], ranges[s:e], anchors, out[s:e], scale, offset, cfg)
+        out[s:e] = solve_window(t[s:e], ranges[s:e], anchors, out[s:e], scale, offset, cfg, ground)
         if progress is not None:
             progress(i + 1, len(starts))
     return out
+
+
+class GroundMap:
+    """The prior map's ground height: z of the training position nearest in xy (tags' positions
+    in the anchors' frame), so a tag's height can be tied to the terrain it drives on. Where the
+    nearest training position is farther than ``max_distance`` m in xy the map says nothing (NaN:
+    no height factor there), as the terrain off the map is unknown."""
+
+    def __init__(self, positions: np.ndarray, max_distance: float | None = 10.0, max_points: int = 200_000):
+        from scipy.spatial import cKDTree
+
+        p = np.asarray(positions, float).reshape(-1, 3)
+        p = p[np.isfinite(p).all(axis=1)]
+        if len(p) == 0:
+            raise ValueError("GroundMap: no training positions")
+        if len(p) > max_points:  # 50 ms steps are dense: a regular subsample keeps the shape
+            p = p[:: int(np.ceil(len(p) / max_points))]
+        self.tree, self.z = cKDTree(p[:, :2]), p[:, 2]
+        self.max_distance = np.inf if max_distance is None else float(max_distance)
+
+    def __call__(self, xy: np.ndarray) -> np.ndarray:
+        dist, idx = self.tree.query(np.asarray(xy, float))
+        return np.where(dist <= self.max_distance, self.z[idx], np.nan)

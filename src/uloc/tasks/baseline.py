@@ -15,7 +15,7 @@ from tqdm import tqdm
 
 from uloc.baselines.calibration import calibrate_anchors
 from uloc.baselines.geometry import interpolate_gaps, multilaterate
-from uloc.baselines.go import GOConfig, graph_optimize
+from uloc.baselines.go import GOConfig, GroundMap, graph_optimize
 from uloc.errors import ULocError
 from uloc.tasks import common
 
@@ -24,7 +24,7 @@ METHODS = ("go", "multilateration")
 ANCHORS = ("surveyed", "calibrated")
 
 
-def _estimate(method, seq_t, ranges, anchors, scale, offset, go_cfg, desc):
+def _estimate(method, seq_t, ranges, anchors, scale, offset, go_cfg, desc, ground=None):
     """Tag positions (T, tags, 3) in the anchors' frame."""
     solved = [multilaterate(ranges[:, k], anchors, scale, offset) for k in range(ranges.shape[1])]
     init = np.stack([p for p, _ in solved], axis=1)
@@ -41,7 +41,7 @@ def _estimate(method, seq_t, ranges, anchors, scale, offset, go_cfg, desc):
         bar.update(1)
 
     try:
-        return graph_optimize(seq_t, ranges, anchors, init, scale, offset, go_cfg, progress)
+        return graph_optimize(seq_t, ranges, anchors, init, scale, offset, go_cfg, progress, ground)
     finally:
         bar.close()
 
@@ -64,16 +64,18 @@ def baseline(cfg):
     go_cfg = GOConfig(**{f.name: cfg.go[f.name] for f in fields(GOConfig) if f.name in cfg.go})
     label_in_l = getattr(dm, "label_source", "gndtruth") == "slamprior"
     extra: dict[str, float] = {}
+    needs_train = which == "calibrated" or (method == "go" and go_cfg.sigma_height is not None)
+    train = dm.load_sequences("train") if needs_train else []
+    if needs_train and not train:
+        raise ULocError(f"{'anchors=calibrated' if which == 'calibrated' else 'go.sigma_height'} needs "
+                        "training sequences (data.train)")
+    train_pos = np.concatenate([s.pos[:, list(dm.tag_index)] for s in train]) if train else None
     if which == "surveyed":
         anchors, scale, offset = site.anchors, None, None  # frame G
         to_label = site.to_l if label_in_l else (lambda p: p)
     else:
-        train = dm.load_sequences("train")
-        if not train:
-            raise ULocError("anchors=calibrated needs training sequences (data.train)")
-        pos = np.concatenate([s.pos[:, list(dm.tag_index)] for s in train])
         rng = np.concatenate([s.ranges[:, list(dm.tag_index)] for s in train])
-        cal = calibrate_anchors(pos, rng, f_scale=float(cfg.calibration.f_scale),
+        cal = calibrate_anchors(train_pos, rng, f_scale=float(cfg.calibration.f_scale),
                                 fit_scale=bool(cfg.calibration.fit_scale))
         anchors, scale, offset = cal.anchors, cal.scale, cal.offset  # the labels' frame
         to_label = lambda p: p  # noqa: E731
@@ -91,6 +93,10 @@ def baseline(cfg):
             bad = [str(a) for a in np.flatnonzero(np.isnan(anchors[:, 0]))]
             raise ULocError(f"anchors=calibrated: anchors {', '.join(bad)} have too few training ranges to calibrate")
 
+    ground = None
+    if method == "go" and go_cfg.sigma_height is not None:
+        # the prior map's terrain in the anchors' frame (G for surveyed anchors)
+        ground = GroundMap(dm.label_to_g(site)(train_pos.reshape(-1, 3)) if which == "surveyed" else train_pos)
     split = dm.splits["test"]
     seqs = {s.name: s for s in dm.load_sequences("test")}
     ends = split.starts + dm.seq_len - 1
@@ -98,7 +104,8 @@ def baseline(cfg):
     t0 = time.perf_counter()
     for i, name in enumerate(split.names):
         seq = seqs[name]
-        est = _estimate(method, seq.t, seq.ranges[:, list(dm.tag_index)], anchors, scale, offset, go_cfg, name)
+        est = _estimate(method, seq.t, seq.ranges[:, list(dm.tag_index)], anchors, scale, offset, go_cfg, name,
+                        ground)
         rows = split.row_seq == i
         pred[rows] = to_label(est).reshape(len(seq), -1)
     elapsed = time.perf_counter() - t0
