@@ -1,5 +1,5 @@
 """Training recipes: range augmentation (what it changes, what it leaves alone, where it runs)
-and the learning-rate schedule."""
+and the cosine learning-rate schedule."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import pytest
 import torch
 from conftest import TINY_SIM, compose_cfg
 
+from uloc.callbacks import StepLR
 from uloc.models.augment import RangeAugment
 from uloc.tasks import fit
 from uloc.utils import ULocError
@@ -94,17 +95,24 @@ def test_bad_augment_option_is_one_clear_error(tmp_path):
         fit(cfg)
 
 
-@pytest.mark.parametrize("schedule", ["constant", "cosine"])
-def test_lr_schedule(tmp_path, schedule):
-    cfg = compose_cfg(tmp_path, ["model=gru", *TINY_SIM, "logger=none", "trainer.max_epochs=3",
-                                 f"model.lr_schedule={schedule}", "model.lr=0.002"])
-    _, objects = fit(cfg)
-    lr = objects["trainer"].optimizers[0].param_groups[0]["lr"]
-    assert lr == pytest.approx(0.002 if schedule == "constant" else 0.002 / 100)
-
-
-def test_cosine_needs_a_finite_schedule(tmp_path):
-    cfg = compose_cfg(tmp_path, ["model=gru", *TINY_SIM, "logger=none", "trainer.max_epochs=-1",
-                                 "+trainer.max_steps=2", "model.lr_schedule=cosine"])
+def test_cosine_schedule_values():
+    cb = StepLR(schedule="cosine", min_factor=0.01)
+    assert cb.lr_at(0, 1e-3, 20) == pytest.approx(1e-3)
+    assert cb.lr_at(19, 1e-3, 20) == pytest.approx(1e-5)  # the last epoch
+    assert cb.lr_at(10, 1e-3, 21) == pytest.approx(1e-3 * (0.01 + 0.99 * 0.5))  # halfway
+    lrs = [cb.lr_at(e, 1e-3, 20) for e in range(20)]
+    assert all(a > b for a, b in zip(lrs, lrs[1:], strict=False))
     with pytest.raises(ULocError, match="max_epochs"):
-        fit(cfg)
+        cb.lr_at(3, 1e-3, -1)
+    with pytest.raises(ValueError, match="schedule"):
+        StepLR(schedule="linear")
+
+
+@pytest.mark.parametrize("schedule", ["step", "cosine"])
+def test_lr_schedule_in_fit(tmp_path, schedule):
+    cfg = compose_cfg(tmp_path, ["model=gru", *TINY_SIM, "logger=none", "trainer.max_epochs=3",
+                                 f"callbacks.step_lr.schedule={schedule}", "callbacks.step_lr.step_size=2",
+                                 "model.lr=0.002"])
+    _, objects = fit(cfg)
+    lr = objects["trainer"].optimizers[0].param_groups[0]["lr"]  # set at the start of the last epoch
+    assert lr == pytest.approx(0.002 * 0.5 if schedule == "step" else 0.002 * 0.01)

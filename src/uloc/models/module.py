@@ -13,16 +13,13 @@ from torch import nn
 
 from uloc.metrics import GroupedRMSE, position_of_interest
 from uloc.models.augment import RangeAugment
-from uloc.utils import ULocError, build_network
+from uloc.utils import build_network
 
 log = logging.getLogger(__name__)
 
 UNIT_SCALE = {"m": 1.0, "cm": 100.0}
 #: ``point``: the paper's regression; ``gaussian``: a mean and a per-axis variance per tag
 HEADS = ("point", "gaussian")
-#: ``constant``: Adam at ``lr`` (the paper); ``cosine``: cosine decay per epoch from ``lr`` to
-#: ``lr / 100`` at ``trainer.max_epochs``
-LR_SCHEDULES = ("constant", "cosine")
 
 
 def metric_key(stage: str, unit: str, sequence: str | None = None) -> str:
@@ -78,7 +75,6 @@ class UWBLocalizer(L.LightningModule):
         warmup_epochs: int = 1,
         augment: dict | None = None,
         range_inputs: int | None = None,
-        lr_schedule: str = "constant",
     ):
         super().__init__()
         if head not in HEADS:
@@ -89,8 +85,6 @@ class UWBLocalizer(L.LightningModule):
             raise ValueError(f"unit must be one of {list(UNIT_SCALE)}, got {unit!r}")
         if num_tags * pos_dim != output_dim:
             raise ValueError(f"output_dim {output_dim} != num_tags {num_tags} * pos_dim {pos_dim}")
-        if lr_schedule not in LR_SCHEDULES:
-            raise ValueError(f"lr_schedule must be one of {'|'.join(LR_SCHEDULES)}, got {lr_schedule!r}")
         self.augment = RangeAugment.from_options(augment)
         if range_inputs is not None and not 0 < range_inputs <= input_dim:
             raise ValueError(f"range_inputs must be in 1..{input_dim}, got {range_inputs}")
@@ -292,14 +286,8 @@ class UWBLocalizer(L.LightningModule):
         # the fused kernel (CPU and CUDA) is ~3x faster than the per-tensor loop here
         fused = all(p.dtype in (torch.float32, torch.float64) and p.device.type in ("cpu", "cuda")
                     for g in groups for p in g["params"])
-        optimizer = torch.optim.Adam(groups, lr=self.hparams.lr, fused=fused or None)
-        if self.hparams.lr_schedule == "constant":
-            return optimizer
-        epochs = self.trainer.max_epochs
-        if epochs is None or epochs < 1:
-            raise ULocError(f"model.lr_schedule=cosine needs trainer.max_epochs >= 1, got {epochs}")
-        schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=epochs, eta_min=self.hparams.lr / 100)
-        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": schedule, "interval": "epoch"}}
+        # the learning-rate schedule is a callback (uloc.callbacks.StepLR), a function of the epoch
+        return torch.optim.Adam(groups, lr=self.hparams.lr, fused=fused or None)
 
 
 def count_parameters(module: nn.Module) -> str:

@@ -13,8 +13,11 @@ progress_bar:
   refresh_rate: 20
 epoch_timer:
   _target_: uloc.callbacks.EpochTimer
-# the paper's schedule: lr (model.lr, 1e-3) halved every 20 epochs
+# the per-epoch learning-rate schedule. schedule=step (the paper's): lr (model.lr, 1e-3) times
+# gamma every step_size epochs; schedule=cosine: from lr down to min_factor * lr at the last epoch
 step_lr:
   _target_: uloc.callbacks.StepLR
+  schedule: step
   step_size: 20
   gamma: 0.5
+  min_factor: 0.01

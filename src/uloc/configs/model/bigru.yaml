@@ -8,7 +8,6 @@ net:
   embed_dim: 128
   hidden: [256, 128, 64]
 lr: 1.0e-3
-lr_schedule: constant     # constant (the paper) | cosine (per epoch, to lr/100 at trainer.max_epochs)
 weight_decay: 0.0
 compile: false            # true: torch.compile the network (eager fallback with a warning)
 head: point               # point | gaussian (mean + per-axis variance, Gaussian NLL; see README)

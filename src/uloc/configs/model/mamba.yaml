@@ -13,7 +13,6 @@ net:
   pos_embedding: learned  # learned (the paper) | none (exact streaming at any length)
   scan: fast              # fast (hand-written backward) | compiled (its kernels torch.compiled on their own) | ref (plain loop, autograd)
 lr: 1.0e-3
-lr_schedule: constant     # constant (the paper) | cosine (per epoch, to lr/100 at trainer.max_epochs)
 weight_decay: 0.0         # A_log and D never get weight decay
 # torch.compile the network (inductor fuses the scan loops into C++ kernels on CPU, Triton on
 # CUDA); falls back to eager with a warning where compiling is impossible. The first steps of a
