@@ -27,6 +27,10 @@ go:
   overlap: 50
   max_nfev: 20
   init_gaps: hold     # hold | interpolate: GO's start where < 3 anchors are heard
+  sigma_height: 0.5   # m: tie each tag's z to the prior map's ground height (training positions; null: off);
+                      # 0.5 chosen on training sequences ntu_night_12, ntu_day_05 (docs/experiments.md)
+  sigma_speed: 0.5    # m/s: zero-velocity prior that holds the position through outages (null: off);
+                      # 0.5 chosen on training sequences ntu_night_12, ntu_day_05 (docs/experiments.md)
 
 hydra:
   run:
