@@ -84,6 +84,18 @@ def _residuals(x, t, ranges, anchors, scale, offset, cfg: GOConfig, n_tags: int,
     return np.concatenate(res)
 
 
+def _stencil_rows(rows, cols, r, T, n_tags, width):
+    """Sparsity rows of a finite difference over ``width`` consecutive steps: one row per
+    (first step, tag, axis), in the order the residuals are raveled. Returns the next row."""
+    for t in range(T - width + 1):
+        for k in range(n_tags):
+            for i in range(3):
+                rows += [r] * width
+                cols += [((t + j) * n_tags + k) * 3 + i for j in range(width)]
+                r += 1
+    return r
+
+
 def _sparsity(T, ranges, n_tags, cfg: GOConfig):
     rows, cols = [], []
     r = 0
@@ -99,25 +111,15 @@ def _sparsity(T, ranges, n_tags, cfg: GOConfig):
                 rows.append(r)
                 cols.append((t * n_tags + k) * 3 + 2)
                 r += 1
-    if cfg.sigma_speed is not None and T >= 2:  # one row per (step pair, tag, axis)
-        for t in range(T - 1):
-            for k in range(n_tags):
-                for i in range(3):
-                    rows += [r] * 2
-                    cols += [((t + j) * n_tags + k) * 3 + i for j in range(2)]
-                    r += 1
+    if cfg.sigma_speed is not None and T >= 2:  # first differences (speed)
+        r = _stencil_rows(rows, cols, r, T, n_tags, width=2)
     if n_tags == 2 and cfg.lever is not None:
         for t in range(T):
             rows += [r] * 6
             cols += list(range(t * 6, t * 6 + 6))
             r += 1
-    if T >= 3:
-        for t in range(T - 2):
-            for k in range(n_tags):
-                for i in range(3):
-                    rows += [r] * 3
-                    cols += [((t + j) * n_tags + k) * 3 + i for j in range(3)]
-                    r += 1
+    if T >= 3:  # second differences (acceleration)
+        r = _stencil_rows(rows, cols, r, T, n_tags, width=3)
     return sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(r, T * n_tags * 3))
 
 
