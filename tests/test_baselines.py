@@ -7,6 +7,7 @@ import os
 
 import mlflow
 import numpy as np
+import pandas as pd
 import pytest
 from conftest import compose_cfg
 
@@ -182,3 +183,43 @@ def test_interpolate_gaps_moves_through_unsolved_steps():
     out = interpolate_gaps(t, p, solved)
     np.testing.assert_allclose(out[:, 0], [0, 1, 2, 3, 4, 4])
     np.testing.assert_allclose(out[:, 1], [0, 0, 2 / 3, 4 / 3, 2, 2])
+
+
+def test_breakdown_traces_the_error_to_its_segment(tmp_path):
+    """breakdown: per-segment RMSE of the tags' midpoint; the segment that holds the error has
+    all of the sequence's squared error, 'all' is the sequence's RMSE; bad files and unknown
+    sequences fail in one line naming them."""
+    from uloc.errors import ULocError
+    from uloc.tasks.breakdown import breakdown
+
+    t = np.arange(0, 60, 0.05)  # 60 s at 50 ms
+    frame = {"sequence": ["s1"] * len(t), "t": 1000.0 + t}
+    rng = np.random.default_rng(0)
+    label = rng.normal(size=(len(t), 2, 3)) * 10
+    pred = label.copy()
+    pred[(t >= 20) & (t < 40), :, 0] += 3.0  # both tags 3 m off in x from 20 s to 40 s
+    pred[:, 0, 1] += 0.5
+    pred[:, 1, 1] -= 0.5  # opposite offsets of the two tags: the midpoint is exact
+    for k in range(2):
+        for i, a in enumerate("xyz"):
+            frame[f"pred_pt{k}{a}"] = pred[:, k, i]
+            frame[f"label_pt{k}{a}"] = label[:, k, i]
+    path = tmp_path / "predictions.csv"
+    pd.DataFrame(frame).to_csv(path, index=False)
+    cfg = compose_cfg(tmp_path, [f"predictions={path}"], "breakdown")
+    metrics, out = breakdown(cfg)
+    table = out["table"].set_index("segment")
+    assert list(table.index) == [0, 1, 2, "all"]
+    assert table.loc[1, "rmse"] == pytest.approx(3.0) and table.loc[1, "share"] == pytest.approx(1.0)
+    assert table.loc[0, "rmse"] == pytest.approx(0.0, abs=1e-9) and table.loc[2, "share"] == pytest.approx(0.0)
+    assert table.loc["all", "rmse"] == pytest.approx(3.0 / np.sqrt(3)) == metrics["breakdown/rmse/s1"]
+    assert (tmp_path / "out" / "breakdown.csv").is_file()
+
+    with pytest.raises(ULocError, match="sequence=nope: not in"):
+        breakdown(compose_cfg(tmp_path, [f"predictions={path}", "sequence=nope"], "breakdown"))
+    bad = tmp_path / "bad.csv"
+    pd.DataFrame(frame).drop(columns=["label_pt1y"]).to_csv(bad, index=False)
+    with pytest.raises(ULocError, match=r"bad.csv: lacks label_pt1y"):
+        breakdown(compose_cfg(tmp_path, [f"predictions={bad}"], "breakdown"))
+    with pytest.raises(ULocError, match="missing.csv: file not found"):
+        breakdown(compose_cfg(tmp_path, [f"predictions={tmp_path / 'missing.csv'}"], "breakdown"))

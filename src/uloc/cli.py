@@ -36,6 +36,8 @@ VERBS = {
     "aggregate": ("uloc.tasks.aggregate", "aggregate_task",
                   "mean ± std over seeds from the MLflow store: aggregate model_name=mamba data_name=mcd"),
     "report": ("uloc.tasks.aggregate", "report_task", "the results table from the MLflow store: report data_name=mcd"),
+    "breakdown": ("uloc.tasks.breakdown", "breakdown",
+                  "where a run's error comes from: RMSE per time segment of predictions=<predictions.csv>"),
 }
 GROUPS = ("data", "model", "trainer", "callbacks", "logger", "experiment", "paths")
 

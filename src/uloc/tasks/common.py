@@ -55,6 +55,20 @@ class _DropTips(logging.Filter):
         return "Tip:" not in str(record.msg)
 
 
+def read_predictions(path: str, what: str) -> pd.DataFrame:
+    """A run's predictions.csv (``what``: the option that named it, for the error message)."""
+    p = Path(path)
+    if not p.is_file():
+        raise ULocError(f"{what}={p}: file not found")
+    try:
+        frame = pd.read_csv(p)
+    except Exception as exc:
+        raise ULocError(f"{what}={p}: not a predictions CSV ({exc})") from None
+    if not {"sequence", "t"} <= set(frame.columns) or not any(c.startswith("pred_pt") for c in frame.columns):
+        raise ULocError(f"{what}={p}: expected the predictions.csv of fit/test/baseline (sequence, t, pred_pt...)")
+    return frame
+
+
 def output_dir(cfg: DictConfig) -> Path:
     out = Path(str(cfg.paths.output_dir))
     out.mkdir(parents=True, exist_ok=True)

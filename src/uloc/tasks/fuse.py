@@ -32,19 +32,6 @@ from uloc.evaluation.scoring import distance_to_training
 from uloc.tasks import common
 
 
-def _read(path: str, what: str) -> pd.DataFrame:
-    p = Path(path)
-    if not p.is_file():
-        raise ULocError(f"{what}={p}: file not found")
-    try:
-        frame = pd.read_csv(p)
-    except Exception as exc:
-        raise ULocError(f"{what}={p}: not a predictions CSV ({exc})") from None
-    if not {"sequence", "t"} <= set(frame.columns) or not any(c.startswith("pred_pt") for c in frame.columns):
-        raise ULocError(f"{what}={p}: expected the predictions.csv of fit/test/baseline (sequence, t, pred_pt...)")
-    return frame
-
-
 def _run_name(path: str, given: str | None, key: str) -> str:
     """The name to tag with: ``given``, else the model name / baseline method from the run's
     Hydra config next to the file, else the file's folder name."""
@@ -97,7 +84,8 @@ def fuse_predictions(learned: pd.DataFrame, geometry: pd.DataFrame, dm, train_mi
 
 def fuse(cfg):
     common.quiet_known_warnings()
-    learned, geometry = _read(str(cfg.learned), "learned"), _read(str(cfg.geometry), "geometry")
+    learned = common.read_predictions(str(cfg.learned), "learned")
+    geometry = common.read_predictions(str(cfg.geometry), "geometry")
     dm = common.build_datamodule(cfg.data)
     dm.set_scaler({"x_min": np.zeros(1), "x_span": np.ones(1), "y_min": np.zeros(1), "y_span": np.ones(1)})
     dm.setup("test")
