@@ -44,6 +44,37 @@ def test_validation_is_held_out_tail(root):
     assert len(val.starts) > 0
 
 
+def test_holdout_region_drops_training_rows_inside_it(root):
+    """data.holdout_region: no training or validation row (nor window) has its midpoint in the
+    disc, the rows outside are all kept (split at the disc), and the coverage scores count the
+    test rows in the disc's core as uncovered; bad values fail in one line."""
+    plain = make(root)
+    plain.setup("fit")
+    mid = plain.midpoints(plain.splits["train"].y)
+    center = np.median(plain.midpoints(plain.splits["test"].y)[:, :2], axis=0)  # a disc about the test path
+    radius = 1.5 * float(np.hypot(*(mid[:, :2] - center).T).min())
+    dm = make(root, holdout_region={"center": center.tolist(), "radius": radius}, coverage_radius=0.1 * radius)
+    dm.setup("fit")
+    for role in ("train", "val"):
+        split, ref = dm.splits[role], plain.splits[role]
+        d = np.hypot(*(dm.midpoints(split.y)[:, :2] - center).T)
+        assert (d > radius).all()
+        d_ref = np.hypot(*(plain.midpoints(ref.y)[:, :2] - center).T)
+        assert len(split.y) == int((d_ref > radius).sum())  # every row outside is kept
+        ends = split.starts + dm.seq_len - 1
+        assert (split.row_seq[split.starts] == split.row_seq[ends]).all()  # no window crosses a cut
+    assert any(":" in n for n in dm.splits["train"].names)
+    test = dm.splits["test"]
+    tmid = dm.midpoints(test.y)
+    core = np.hypot(*(tmid[:, :2] - center).T) < radius - dm.coverage_radius
+    scores = dm.extra_scores({"seq": test.row_seq, "end": np.arange(len(test.y)), "pred": test.y,
+                              "target": test.y}, 1.0)
+    assert core.any() and scores["test/frac_uncovered"] >= core.mean()
+    for bad in ({"center": [0.0], "radius": 5.0}, {"center": [0.0, 0.0], "radius": 0.0}, {"radius": 5.0}):
+        with pytest.raises(ULocError, match="data.holdout_region"):
+            make(root, holdout_region=bad)
+
+
 def test_one_tag_ablation_dims(root):
     dm = make(root, tags="tag1")
     dm.setup("fit")

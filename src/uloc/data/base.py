@@ -36,6 +36,20 @@ def resolve_root(root: str | Path | None, what: str) -> Path:
     return path
 
 
+def _parse_region(region) -> tuple[tuple[float, float], float] | None:
+    """``data.holdout_region``: null or {center: [x, y], radius: r} (label frame, metres)."""
+    if region is None:
+        return None
+    try:
+        center = [float(v) for v in region["center"]]
+        radius = float(region["radius"])
+    except (KeyError, TypeError, ValueError):
+        raise ULocError(f"data.holdout_region={region}: expected {{center: [x, y], radius: r}}") from None
+    if len(center) != 2 or not radius > 0:
+        raise ULocError(f"data.holdout_region={region}: center needs 2 values (x, y) and radius must be > 0")
+    return (center[0], center[1]), radius
+
+
 def _identity_collate(batch):
     return batch
 
@@ -166,9 +180,11 @@ class UWBDataModule(L.LightningDataModule):
         tag_index: tuple[int, ...] = (0, 1),
         name: str = "",
         coverage_radius: float | None = None,
+        holdout_region: dict | None = None,
     ):
         super().__init__()
         self.name = name or type(self).__name__
+        self.holdout_region = _parse_region(holdout_region)
         #: test positions farther than this from every training position are "uncovered"
         self.coverage_radius = None if coverage_radius is None else float(coverage_radius)
         if features not in FEATURES:
@@ -301,7 +317,27 @@ class UWBDataModule(L.LightningDataModule):
                 kept.append(seq.slice(0, cut))
                 val.append(seq.slice(cut, len(seq), name=f"{seq.name}:val"))
             train = kept
-        return train, val
+        return self.drop_holdout(train), self.drop_holdout(val)
+
+    def drop_holdout(self, seqs: list[Sequence]) -> list[Sequence]:
+        """``seqs`` less their rows whose tag midpoint lies inside ``holdout_region`` (a disc in
+        xy of the label frame): each sequence becomes its stretches outside, ``<name>:<k>``, so
+        that no window crosses a removed row. A spatial hold-out: test rows in the disc's core
+        are then off the training map by construction (see docs/experiments.md)."""
+        if self.holdout_region is None:
+            return seqs
+        (cx, cy), radius = self.holdout_region
+        out = []
+        for seq in seqs:
+            mid = seq.pos[:, list(self.tag_index), :2].mean(axis=1)
+            outside = np.hypot(mid[:, 0] - cx, mid[:, 1] - cy) > radius
+            if outside.all():
+                out.append(seq)
+                continue
+            edges = np.flatnonzero(np.diff(np.r_[False, outside, False].astype(np.int8)))
+            for k, (a, b) in enumerate(zip(edges[::2], edges[1::2], strict=True)):
+                out.append(seq.slice(int(a), int(b), name=f"{seq.name}:{k}"))
+        return out
 
     # -- Lightning hooks ----------------------------------------------------------------
     def setup(self, stage: str | None = None) -> None:

@@ -65,7 +65,7 @@ def baseline(cfg):
     label_in_l = getattr(dm, "label_source", "gndtruth") == "slamprior"
     extra: dict[str, float] = {}
     needs_train = which == "calibrated" or (method == "go" and go_cfg.sigma_height is not None)
-    train = dm.load_sequences("train") if needs_train else []
+    train = dm.drop_holdout(dm.load_sequences("train")) if needs_train else []
     if needs_train and not train:
         raise ULocError(f"{'anchors=calibrated' if which == 'calibrated' else 'go.sigma_height'} needs "
                         "training sequences (data.train)")

@@ -15,6 +15,9 @@ num_workers: 0
 val_fraction: 0.1
 # test positions farther than this (m) from every training position count as "uncovered"
 coverage_radius: 10.0
+# spatial hold-out: training and validation rows whose tag midpoint lies in this disc (xy, label
+# frame, m) are dropped, e.g. {center: [120, -40], radius: 60}; null: none
+holdout_region: null
 # the paper's split. A named sequence that is absent is an error, except those in `optional`
 # (the paper's sequences our copy of MCD lacks: skipped with one log line); on_missing: skip
 # skips any absent sequence.

@@ -19,3 +19,6 @@ num_workers: 0
 val_fraction: 0.1
 # test positions farther than this (m) from every training position count as "uncovered"
 coverage_radius: 10.0
+# spatial hold-out: training and validation rows whose tag midpoint lies in this disc (xy, label
+# frame, m) are dropped, e.g. {center: [120, -40], radius: 60}; null: none
+holdout_region: null
