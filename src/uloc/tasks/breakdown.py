@@ -67,11 +67,10 @@ def breakdown(cfg):
     path = str(cfg.predictions)
     frame = common.read_predictions(path, "predictions")
     if cfg.sequence is not None:
-        names = [str(cfg.sequence)]
-        unknown = [n for n in names if n not in set(frame["sequence"])]
-        if unknown:
-            raise ULocError(f"sequence={unknown[0]}: not in {path} (has: {', '.join(frame['sequence'].unique())})")
-        frame = frame[frame["sequence"].isin(names)]
+        name = str(cfg.sequence)
+        if name not in set(frame["sequence"]):
+            raise ULocError(f"sequence={name}: not in {path} (has: {', '.join(frame['sequence'].unique())})")
+        frame = frame[frame["sequence"] == name]
     table = segment_table(frame, float(cfg.seconds), path)
     out = Path(str(cfg.paths.output_dir))
     out.mkdir(parents=True, exist_ok=True)
