@@ -18,11 +18,12 @@ geometry: ???
 learned_name: null
 geometry_name: null
 # m from the nearest training position beyond which the geometry is taken (null: data.coverage_radius)
-radius: null
 # ... and only where the geometry is well posed: in >= min_heard_frac of the window's rows some
-# tag hears >= heard_anchors anchors (0: any window)
+# tag hears >= heard_anchors anchors (0: any window). Defaults chosen on a spatial hold-out of the
+# training data (docs/experiments.md, "Idea 3"): radius 0 = the geometry wherever it is well posed
+radius: 0.0
 heard_anchors: 3
-min_heard_frac: 0.95
+min_heard_frac: 0.5
 # m; null: ignore the learner's sigma
 sigma_max: null
 
