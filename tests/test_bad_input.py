@@ -114,6 +114,19 @@ def test_bad_option(tmp_path, args, fragment):
     assert fragment in line, line
 
 
+@pytest.mark.parametrize("args,fragment", [
+    (["method=kalman"], "method=kalman: choose from go, multilateration"),
+    (["go.outlier_gate=null"], "go.map_start needs go.outlier_gate"),
+])
+def test_bad_baseline_option(tmp_path, args, fragment):
+    env = {k: v for k, v in os.environ.items() if k != "ULOC_DEBUG"}
+    res = subprocess.run([sys.executable, "-m", "uloc", "baseline", "data=sim", "logger=none", *args,
+                          f"hydra.run.dir={tmp_path / 'run'}"], cwd=tmp_path, env=env, capture_output=True, text=True,
+                         timeout=300)
+    line = one_error_line(res)
+    assert fragment in line, line
+
+
 def test_missing_data_root(tmp_path):
     line = one_error_line(run_fit(["data=mcd", f"hydra.run.dir={tmp_path / 'run'}"], tmp_path,
                                   {"ULOC_DATA_DIR": str(tmp_path / "absent")}))

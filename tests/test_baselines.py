@@ -90,6 +90,67 @@ def test_robust_loss_beats_least_squares_with_nlos():
     assert robust < 0.7 * plain, (robust, plain)
 
 
+def test_outlier_gate_removes_a_persistent_multipath_range():
+    """One anchor reads 30 m long for 10 s (multipath): Huber bounds its pull but keeps it; the
+    gate's rounds drop it and land near the truth. Without outliers the gate changes nothing."""
+    _, anchors, t, pos, ranges = simulate(nlos=0.0, rows=600, seed=3)
+    heard = (ranges > 0).any(1).sum(0)
+    worst = np.argmax(heard)
+    bad = ranges.copy()
+    stretch = slice(200, 400)
+    bad[stretch, :, worst] = np.where(bad[stretch, :, worst] > 0, bad[stretch, :, worst] + 30.0, 0.0)
+    init = np.stack([multilaterate(bad[:, k], anchors)[0] for k in range(2)], 1)
+    huber = graph_optimize(t, bad, anchors, init)
+    gated = graph_optimize(t, bad, anchors, init, cfg=GOConfig(outlier_gate=10.0))
+    e_huber, e_gated = rmse_mid(huber[stretch], pos[stretch]), rmse_mid(gated[stretch], pos[stretch])
+    assert e_gated < 0.5 * e_huber and e_gated < 0.5, (e_gated, e_huber)
+    clean_init = np.stack([multilaterate(ranges[:, k], anchors)[0] for k in range(2)], 1)
+    plain = graph_optimize(t, ranges, anchors, clean_init)
+    np.testing.assert_allclose(graph_optimize(t, ranges, anchors, clean_init, cfg=GOConfig(outlier_gate=10.0)),
+                               plain, atol=0.05)
+
+
+def test_map_start_picks_the_solution_on_the_prior_map():
+    """Parked for 10 s, one anchor heard by multipath: anchors 0-2 fit the mirror point (across
+    anchors 0-1's line, 60 m off the path) exactly, anchors 0, 1, 3, 5 the truth. From the mirror
+    start GO stays there; ``map_start`` re-solves the window from the alternative start and
+    keeps the solution on the map (the path driven), which has the lower gated cost. With a map
+    through the mirror instead, the off-map solution that explains the ranges better is kept."""
+    anchors = np.array([[0.0, 0, 5], [100, 0, 5], [50, 100, 5], [0, 100, 8], [100, 100, -3], [-50, 50, 2]])
+    t = np.arange(600) * 0.05
+    truth = np.zeros((600, 1, 3))
+    truth[:, 0, 0] = 50 + 2.0 * np.clip(t - 10, 0, None)  # parked 10 s, then 2 m/s along +x
+    truth[:, 0, 1] = 30.0
+    mirror = np.array([50.0, -30, 0])
+    ranges = np.linalg.norm(truth[:, :, None] - anchors[None, None], axis=-1)
+    ranges[:200, :, 4] = 0.0  # parked: anchors 0-3 and 5
+    ranges[200:, :, 5] = 0.0  # driving: anchors 0-4
+    ranges[:200, 0, 2] = np.linalg.norm(mirror - anchors[2])  # anchor 2: multipath, fits the mirror
+    start = truth.copy()
+    start[:200, 0] = mirror  # where the Huber rounds settle from a multilateration start
+    alternative = truth.copy()
+    alternative[:200, 0] = truth[200, 0]  # e.g. multilateration without anchor 2, held from its first fix
+    ground = GroundMap(truth[:, 0])
+    kw = dict(outlier_gate=10.0, window=300, overlap=50)
+    plain = graph_optimize(t, ranges, anchors, start, cfg=GOConfig(**kw), ground=ground, alternatives=[alternative])
+    mapped = graph_optimize(t, ranges, anchors, start, cfg=GOConfig(map_start=20.0, **kw), ground=ground,
+                            alternatives=[alternative])
+    far = GroundMap(truth[:, 0] + np.array([0.0, -60, 0]))  # a "map" through the mirror point
+    kept = graph_optimize(t, ranges, anchors, truth, cfg=GOConfig(map_start=20.0, **kw), ground=far,
+                          alternatives=[start])
+    err = lambda X: float(np.median(np.linalg.norm(X[:200, 0, :2] - truth[:200, 0, :2], axis=1)))  # noqa: E731
+    assert err(plain) > 50, err(plain)
+    assert err(mapped) < 1.0, err(mapped)
+    assert err(kept) < 1.0, err(kept)
+    # on the map already: nothing changes; without a gate or a map: refused
+    np.testing.assert_allclose(
+        graph_optimize(t, ranges, anchors, truth, cfg=GOConfig(map_start=20.0, **kw), ground=ground,
+                       alternatives=[start]),
+        graph_optimize(t, ranges, anchors, truth, cfg=GOConfig(**kw), ground=ground))
+    with pytest.raises(ValueError, match="map_start"):
+        graph_optimize(t, ranges, anchors, start, cfg=GOConfig(map_start=20.0), ground=ground)
+
+
 def test_multilateration_few_anchor_rule():
     anchors = np.array([[0.0, 0, 5], [50, 0, 5], [0, 50, 5], [50, 50, 8]])
     p = np.array([20.0, 10.0, 0.5])

@@ -44,6 +44,22 @@ class GOConfig:
     # speed: a zero-velocity prior of sigma_speed m/s on each step, so that a long outage
     # (1-2 anchors for seconds) holds the position instead of extrapolating the velocity
     sigma_speed: float | None = None
+    # outlier gate (None: off): after the robust rounds, gate_iters more rounds in which a range
+    # whose residual exceeds outlier_gate m gets weight 0: a redescending loss once GO has
+    # started near the answer (Huber bounds an NLOS range's pull but never removes it, and a
+    # Cauchy loss from the multilateration start settles on wrong points: docs/experiments.md)
+    outlier_gate: float | None = None
+    gate_iters: int = 2
+    # map start (None: off; needs outlier_gate): a window whose solution lies a median of more
+    # than map_start m from every training position is solved again from each alternative start
+    # (multilateration without one of the anchors: see uloc.tasks.baseline); the alternative
+    # within map_near m of the map (median) with the lowest gated range cost replaces it if that
+    # cost is no higher than the first solution's. A multipath range can make multilateration
+    # start GO at a point off every path, where the Huber rounds settle; the gated cost then
+    # prefers the start without that anchor, and the cost rule keeps a solution that is off the
+    # map because the vehicle is (an uncovered drive) where it is
+    map_start: float | None = None
+    map_near: float = 10.0
 
 
 def robust_weights(r: np.ndarray, loss: str, c: float) -> np.ndarray:
@@ -130,10 +146,14 @@ def solve_window(t, ranges, anchors, x0, scale, offset, cfg: GOConfig, ground=No
     sparsity = _sparsity(T, ranges, n_tags, cfg)
     x = x0.ravel().astype(float)
     rounds = 1 if cfg.loss == "linear" and cfg.sigma_height is None else cfg.irls_iters
-    for _ in range(rounds):
+    gate_rounds = 0 if cfg.outlier_gate is None else cfg.gate_iters
+    for i in range(rounds + gate_rounds):
         P = x.reshape(T, n_tags, 3)
         r = _range_residuals(P, ranges, anchors, scale, offset, cfg)
-        sqrt_w = np.sqrt(robust_weights(r, cfg.loss, cfg.f_scale))
+        w = robust_weights(r, cfg.loss, cfg.f_scale)
+        if i >= rounds:  # the gate's rounds: residuals in metres
+            w = w * (np.abs(r) * cfg.sigma_range <= cfg.outlier_gate)
+        sqrt_w = np.sqrt(w)
         # the ground height under the current estimate, held fixed within a round
         z_ground = None if cfg.sigma_height is None else ground(P[..., :2].reshape(-1, 2)).reshape(T, n_tags)
         x = least_squares(
@@ -143,22 +163,55 @@ def solve_window(t, ranges, anchors, x0, scale, offset, cfg: GOConfig, ground=No
     return x.reshape(T, n_tags, 3)
 
 
+def _gated_cost(X, ranges, anchors, scale, offset, cfg: GOConfig) -> float:
+    """Sum over the heard ranges of min(residual, gate)^2 in m^2: a truncated loss, so a range
+    that a solution leaves out costs the same whatever its error."""
+    r = _range_residuals(X, ranges, anchors, scale, offset, cfg) * cfg.sigma_range
+    return float(np.minimum(r**2, cfg.outlier_gate**2).sum())
+
+
+def _map_start(X, t, ranges, anchors, alternatives, scale, offset, cfg: GOConfig, ground):
+    """X, or the on-map solution from an alternative start that explains the ranges at least as
+    well when X lies off the map (see ``GOConfig.map_start``); alternatives: (T, tags, 3) starts
+    for this window."""
+    off = lambda P: float(np.median(ground.distance(P[..., :2].reshape(-1, 2))))  # noqa: E731
+    if off(X) <= cfg.map_start:
+        return X
+    best, best_cost = X, _gated_cost(X, ranges, anchors, scale, offset, cfg)
+    for start in alternatives:
+        Y = solve_window(t, ranges, anchors, start, scale, offset, cfg, ground)
+        if off(Y) <= cfg.map_near:
+            cost = _gated_cost(Y, ranges, anchors, scale, offset, cfg)
+            if cost <= best_cost:
+                best, best_cost = Y, cost
+    return best
+
+
 def graph_optimize(t, ranges, anchors, init, scale=None, offset=None, cfg: GOConfig | None = None,
-                   progress=None, ground=None) -> np.ndarray:
+                   progress=None, ground=None, alternatives=None) -> np.ndarray:
     """Tag positions (T, tags, 3) from ranges (T, tags, A); init (T, tags, 3), e.g. from
     multilateration. Windows are solved in order, each starting from the previous one's overlap.
-    ``ground``: xy (M, 2) -> ground z (M,) for ``cfg.sigma_height`` (see :class:`GroundMap`)."""
+    ``ground``: the training positions (:class:`GroundMap`), for ``cfg.sigma_height`` and
+    ``cfg.map_start``; ``alternatives``: further starts (list of (T, tags, 3)) for
+    ``cfg.map_start``."""
     cfg = cfg or GOConfig()
     T = len(t)
     A = anchors.shape[0]
     scale = np.ones(A) if scale is None else np.asarray(scale, float)
     offset = np.zeros(A) if offset is None else np.asarray(offset, float)
+    if cfg.map_start is not None and (cfg.outlier_gate is None or ground is None):
+        raise ValueError("go.map_start needs go.outlier_gate and the training positions (ground map)")
     out = init.astype(float).copy()
     step = max(cfg.window - cfg.overlap, 1)
     starts = list(range(0, max(T - cfg.overlap, 1), step))
     for i, s in enumerate(starts):
         e = min(s + cfg.window, T)
-        out[s:e] = solve_window(t[s:e], ranges[s:e], anchors, out[s:e], scale, offset, cfg, ground)
+        X = solve_window(t[s:e], ranges[s:e], anchors, out[s:e], scale, offset, cfg, ground)
+        if cfg.map_start is not None and alternatives:
+            # a start equal to the first one here (mostly: an anchor this window does not hear) adds nothing
+            starts_here = [a[s:e] for a in alternatives if not np.array_equal(a[s:e], init[s:e])]
+            X = _map_start(X, t[s:e], ranges[s:e], anchors, starts_here, scale, offset, cfg, ground)
+        out[s:e] = X
         if progress is not None:
             progress(i + 1, len(starts))
     return out
@@ -185,3 +238,7 @@ class GroundMap:
     def __call__(self, xy: np.ndarray) -> np.ndarray:
         dist, idx = self.tree.query(np.asarray(xy, float))
         return np.where(dist <= self.max_distance, self.z[idx], np.nan)
+
+    def distance(self, xy: np.ndarray) -> np.ndarray:
+        """xy distance (M,) from points (M, 2) to the nearest training position (no gate)."""
+        return self.tree.query(np.asarray(xy, float))[0]

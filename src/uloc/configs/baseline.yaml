@@ -31,6 +31,14 @@ go:
                       # 0.5 chosen on training sequences ntu_night_12, ntu_day_05 (docs/experiments.md)
   sigma_speed: 0.5    # m/s: zero-velocity prior that holds the position through outages (null: off);
                       # 0.5 chosen on training sequences ntu_night_12, ntu_day_05 (docs/experiments.md)
+  outlier_gate: 10.0  # m: then gate_iters rounds without the ranges whose residual exceeds it (null: off);
+                      # 10 chosen on training sequences ntu_night_12, ntu_day_05 (docs/experiments.md)
+  gate_iters: 2
+  map_start: 20.0     # m: a window solved farther (median) than this from every training position is solved
+                      # again from multilateration without each anchor; an alternative on the map (map_near)
+                      # that explains the ranges at least as well (gated cost) replaces it (null: off).
+                      # 2x the coverage radius, not tuned (docs/experiments.md)
+  map_near: 10.0      # m: "on the map" for map_start (the project's coverage radius)
 
 hydra:
   run:

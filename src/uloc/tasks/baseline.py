@@ -24,16 +24,29 @@ METHODS = ("go", "multilateration")
 ANCHORS = ("surveyed", "calibrated")
 
 
+def _start(seq_t, ranges, anchors, scale, offset, go_cfg):
+    """GO's start (T, tags, 3): per-step multilateration, its gaps filled by ``go.init_gaps``
+    (go_cfg None: held, the multilateration baseline)."""
+    solved = [multilaterate(ranges[:, k], anchors, scale, offset) for k in range(ranges.shape[1])]
+    if go_cfg is not None and go_cfg.init_gaps == "interpolate":
+        return np.stack([interpolate_gaps(seq_t, p, ok) for p, ok in solved], axis=1)
+    return np.stack([p for p, _ in solved], axis=1)
+
+
 def _estimate(method, seq_t, ranges, anchors, scale, offset, go_cfg, desc, ground=None):
     """Tag positions (T, tags, 3) in the anchors' frame."""
-    solved = [multilaterate(ranges[:, k], anchors, scale, offset) for k in range(ranges.shape[1])]
-    init = np.stack([p for p, _ in solved], axis=1)
+    if method == "go" and go_cfg.init_gaps not in ("hold", "interpolate"):
+        raise ULocError(f"go.init_gaps={go_cfg.init_gaps}: choose hold or interpolate")
+    init = _start(seq_t, ranges, anchors, scale, offset, go_cfg if method == "go" else None)
     if method == "multilateration":
         return init
-    if go_cfg.init_gaps == "interpolate":
-        init = np.stack([interpolate_gaps(seq_t, p, ok) for p, ok in solved], axis=1)
-    elif go_cfg.init_gaps != "hold":
-        raise ULocError(f"go.init_gaps={go_cfg.init_gaps}: choose hold or interpolate")
+    alternatives = None
+    if go_cfg.map_start is not None:  # the starts without each anchor heard (GOConfig.map_start)
+        alternatives = []
+        for a in np.flatnonzero((ranges > 0).any(axis=(0, 1))):
+            without = ranges.copy()
+            without[..., a] = 0.0
+            alternatives.append(_start(seq_t, without, anchors, scale, offset, go_cfg))
     bar = tqdm(total=None, desc=desc, unit="window", leave=False)
 
     def progress(i, n):
@@ -41,7 +54,7 @@ def _estimate(method, seq_t, ranges, anchors, scale, offset, go_cfg, desc, groun
         bar.update(1)
 
     try:
-        return graph_optimize(seq_t, ranges, anchors, init, scale, offset, go_cfg, progress, ground)
+        return graph_optimize(seq_t, ranges, anchors, init, scale, offset, go_cfg, progress, ground, alternatives)
     finally:
         bar.close()
 
@@ -53,6 +66,10 @@ def baseline(cfg):
         raise ULocError(f"method={method}: choose from {', '.join(METHODS)}")
     if which not in ANCHORS:
         raise ULocError(f"anchors={which}: choose from {', '.join(ANCHORS)}")
+    go_cfg = GOConfig(**{f.name: cfg.go[f.name] for f in fields(GOConfig) if f.name in cfg.go})
+    if method == "go" and go_cfg.map_start is not None and go_cfg.outlier_gate is None:
+        raise ULocError("go.map_start needs go.outlier_gate (its gated cost compares the starts): set a gate "
+                        "or go.map_start=null")
     dm = common.build_datamodule(cfg.data)
     if not hasattr(dm, "site"):
         raise ULocError(f"data={dm.name}: the baselines need a site file with anchors (MCD-layout data)")
@@ -61,13 +78,13 @@ def baseline(cfg):
     site = dm.site()
     if site is None:
         raise ULocError(f"data={dm.name}: no site.yaml next to the label folders of {dm.root}")
-    go_cfg = GOConfig(**{f.name: cfg.go[f.name] for f in fields(GOConfig) if f.name in cfg.go})
     label_in_l = getattr(dm, "label_source", "gndtruth") == "slamprior"
     extra: dict[str, float] = {}
-    needs_train = which == "calibrated" or (method == "go" and go_cfg.sigma_height is not None)
+    needs_ground = method == "go" and (go_cfg.sigma_height is not None or go_cfg.map_start is not None)
+    needs_train = which == "calibrated" or needs_ground
     train = dm.drop_holdout(dm.load_sequences("train")) if needs_train else []
     if needs_train and not train:
-        raise ULocError(f"{'anchors=calibrated' if which == 'calibrated' else 'go.sigma_height'} needs "
+        raise ULocError(f"{'anchors=calibrated' if which == 'calibrated' else 'go.sigma_height / go.map_start'} needs "
                         "training sequences (data.train)")
     train_pos = np.concatenate([s.pos[:, list(dm.tag_index)] for s in train]) if train else None
     if which == "surveyed":
@@ -94,7 +111,7 @@ def baseline(cfg):
             raise ULocError(f"anchors=calibrated: anchors {', '.join(bad)} have too few training ranges to calibrate")
 
     ground = None
-    if method == "go" and go_cfg.sigma_height is not None:
+    if needs_ground:
         # the prior map's terrain in the anchors' frame (G for surveyed anchors)
         ground = GroundMap(dm.label_to_g(site)(train_pos.reshape(-1, 3)) if which == "surveyed" else train_pos)
     split = dm.splits["test"]
