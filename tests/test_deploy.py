@@ -223,6 +223,13 @@ def test_seed_ensemble_scores_its_spread_and_the_mixture():
     assert {"seed ensemble (spread)", "seed ensemble (mixture)", "Gaussian head (seeds pooled)"} == set(curves)
     with pytest.raises(ValueError, match="other test windows"):
         seed_ensemble([frames[0], frames[1].iloc[1:]])
+    # seeds that agree exactly on some windows (a fused run's geometry): no spread scores there
+    same = [f.copy() for f in frames]
+    for f in same[1:]:
+        f.iloc[:10, f.columns.get_loc("pred_pt0x"):] = same[0].iloc[:10, same[0].columns.get_loc("pred_pt0x"):].values
+    metrics, curves = seed_ensemble(same)
+    assert "ensemble/rmse" in metrics and not any(k.startswith("ensemble/spread/") for k in metrics)
+    assert "ensemble/mixture/nll" in metrics and "seed ensemble (spread)" not in curves
 
 
 @pytest.mark.slow

@@ -56,7 +56,10 @@ def seed_ensemble(frames: list[pd.DataFrame], scale: float = 1.0):
         sel = (base.sequence == name).values
         metrics[f"ensemble/rmse/{name}"] = float(np.sqrt((err[sel] ** 2).sum(1).mean())) * scale
     spread = mids.var(axis=0, ddof=1)
-    estimates = {"spread": spread}
+    # windows where every seed gives the same estimate (deterministic parts, e.g. a fused run's
+    # geometric windows) have no spread: it is no uncertainty estimate there, so it is not scored
+    # (its NLL would be dominated by err^2 / 0)
+    estimates = {} if (spread <= 0).all(axis=1).any() else {"spread": spread}
     if all(f"std_pt{tags[0]}{axes[0]}" in f.columns for f in frames):
         head = np.stack([np.stack([sum(f[f"std_pt{t}{a}"] ** 2 for t in tags) / len(tags) ** 2 for a in axes], axis=1)
                          for f in frames])  # (seeds, N, d) variance of each seed's midpoint
