@@ -67,11 +67,15 @@ def corrupt(lines: list[str], case: str) -> tuple[list[str] | bytes, str]:
 CASES = ["columns", "text", "nan", "inf", "negative", "duplicate_t", "decreasing_t", "empty", "binary", "huge_value"]
 
 
-def run_fit(args, cwd, env_extra=None):
+def run_uloc(verb, args, cwd, env_extra=None):
     env = {k: v for k, v in os.environ.items() if k != "ULOC_DEBUG"}
     env.update(env_extra or {})
-    return subprocess.run([sys.executable, "-m", "uloc", "fit", "logger=none", *args], cwd=cwd, env=env,
+    return subprocess.run([sys.executable, "-m", "uloc", verb, "logger=none", *args], cwd=cwd, env=env,
                           capture_output=True, text=True, timeout=300)
+
+
+def run_fit(args, cwd, env_extra=None):
+    return run_uloc("fit", args, cwd, env_extra)
 
 
 def one_error_line(res) -> str:
@@ -117,13 +121,10 @@ def test_bad_option(tmp_path, args, fragment):
 @pytest.mark.parametrize("args,fragment", [
     (["method=kalman"], "method=kalman: choose from go, multilateration"),
     (["go.outlier_gate=null"], "go.map_start needs go.outlier_gate"),
+    (["go.init_gaps=spline"], "go.init_gaps=spline: choose hold or interpolate"),
 ])
 def test_bad_baseline_option(tmp_path, args, fragment):
-    env = {k: v for k, v in os.environ.items() if k != "ULOC_DEBUG"}
-    res = subprocess.run([sys.executable, "-m", "uloc", "baseline", "data=sim", "logger=none", *args,
-                          f"hydra.run.dir={tmp_path / 'run'}"], cwd=tmp_path, env=env, capture_output=True, text=True,
-                         timeout=300)
-    line = one_error_line(res)
+    line = one_error_line(run_uloc("baseline", ["data=sim", *args, f"hydra.run.dir={tmp_path / 'run'}"], tmp_path))
     assert fragment in line, line
 
 

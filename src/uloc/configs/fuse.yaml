@@ -17,11 +17,12 @@ geometry: ???
 # names for the run's model tag (default: from each run's .hydra/config.yaml)
 learned_name: null
 geometry_name: null
+# Defaults chosen on a spatial hold-out of the training data (docs/experiments.md, "Idea 3"):
+# radius 0 = the geometry wherever it is well posed.
 # m from the nearest training position beyond which the geometry is taken (null: data.coverage_radius)
-# ... and only where the geometry is well posed: in >= min_heard_frac of the window's rows some
-# tag hears >= heard_anchors anchors (0: any window). Defaults chosen on a spatial hold-out of the
-# training data (docs/experiments.md, "Idea 3"): radius 0 = the geometry wherever it is well posed
 radius: 0.0
+# ... and only where the geometry is well posed: in >= min_heard_frac of the window's rows some
+# tag hears >= heard_anchors anchors (0: any window)
 heard_anchors: 3
 min_heard_frac: 0.5
 # m; null: ignore the learner's sigma

@@ -35,8 +35,6 @@ def _start(seq_t, ranges, anchors, scale, offset, go_cfg):
 
 def _estimate(method, seq_t, ranges, anchors, scale, offset, go_cfg, desc, ground=None):
     """Tag positions (T, tags, 3) in the anchors' frame."""
-    if method == "go" and go_cfg.init_gaps not in ("hold", "interpolate"):
-        raise ULocError(f"go.init_gaps={go_cfg.init_gaps}: choose hold or interpolate")
     init = _start(seq_t, ranges, anchors, scale, offset, go_cfg if method == "go" else None)
     if method == "multilateration":
         return init
@@ -67,6 +65,8 @@ def baseline(cfg):
     if which not in ANCHORS:
         raise ULocError(f"anchors={which}: choose from {', '.join(ANCHORS)}")
     go_cfg = GOConfig(**{f.name: cfg.go[f.name] for f in fields(GOConfig) if f.name in cfg.go})
+    if method == "go" and go_cfg.init_gaps not in ("hold", "interpolate"):
+        raise ULocError(f"go.init_gaps={go_cfg.init_gaps}: choose hold or interpolate")
     if method == "go" and go_cfg.map_start is not None and go_cfg.outlier_gate is None:
         raise ULocError("go.map_start needs go.outlier_gate (its gated cost compares the starts): set a gate "
                         "or go.map_start=null")
