@@ -3,12 +3,15 @@ mambapy's block, and streaming."""
 
 from __future__ import annotations
 
+import os
+import shutil
+
 import pytest
 import torch
 
-from uloc.models.mamba import MambaLocalizer, selective_scan, selective_scan_ref
+from uloc.models.mamba import MambaLocalizer, kernel, selective_scan, selective_scan_ref
 from uloc.models.mamba import scan as S
-from uloc.models.mamba.block import MambaConfig, ResidualBlock
+from uloc.models.mamba.block import MambaConfig, ResidualBlock, conv_silu
 from uloc.models.mamba.localizer import RollingWindow
 
 
@@ -33,7 +36,8 @@ def scan_inputs(batch, length, dim=6, n=4, seed=0, dtype=torch.float64):
 def values_and_grads(fn, inputs, **kw):
     for t in inputs.values():
         t.grad = None
-    y = fn(**inputs, delta_softplus=True, **kw)
+    kw.setdefault("delta_softplus", True)
+    y = fn(**inputs, **kw)
     weights = torch.linspace(-1, 1, y.numel(), dtype=y.dtype).reshape(y.shape)  # a non-trivial dL/dy
     (y * weights).sum().backward()
     return y.detach().clone(), {k: t.grad.clone() for k, t in inputs.items()}
@@ -73,6 +77,132 @@ def test_parity_detects_a_perturbed_scan(monkeypatch):
     monkeypatch.setattr(S, "_eager_forward", perturbed)
     y, _ = values_and_grads(selective_scan, inputs)
     assert not torch.allclose(y, y_ref, rtol=1e-10, atol=1e-10)
+
+
+def require_kernel():
+    """The C++ scan kernel, built; skipped only where it is switched off or there is no compiler
+    (a build that fails where a compiler exists fails the test)."""
+    if os.environ.get("ULOC_SCAN_KERNEL") == "0" or shutil.which(os.environ.get("CXX", "c++")) is None:
+        pytest.skip("C++ scan kernel switched off (ULOC_SCAN_KERNEL=0) or no C++ compiler")
+    assert kernel.load_kernel(), "the C++ scan kernel did not build (see the RuntimeWarning)"
+
+
+@pytest.mark.parametrize("length", [1, 7, 20, 64])
+@pytest.mark.parametrize("batch", [1, 5])
+@pytest.mark.parametrize("op", ["gated", "core"])
+def test_kernel_scan_matches_reference_float64(length, batch, op):
+    """The C++ kernel: values and gradients of every input as the reference, float64. 37
+    channels = two full 16-lane chunks and a partial one. ``core``: no skip, gate or softplus."""
+    require_kernel()
+    inputs = scan_inputs(batch, length, dim=37, n=5, seed=length * 10 + batch)
+    if op == "core":
+        inputs = {k: inputs[k] for k in ("u", "delta", "A", "B", "C")}
+    softplus = op == "gated"
+    y_ref, g_ref = values_and_grads(selective_scan_ref, inputs, delta_softplus=softplus)
+    y, g = values_and_grads(selective_scan, inputs, delta_softplus=softplus, backend="kernel")
+    torch.testing.assert_close(y, y_ref, rtol=1e-10, atol=1e-10)
+    for key in inputs:
+        torch.testing.assert_close(g[key], g_ref[key], rtol=1e-9, atol=1e-9, msg=f"grad {key}")
+    # not vacuous: a relative change of 1e-6 in delta is far outside the tolerance
+    with torch.no_grad():
+        moved = {**inputs, "delta": inputs["delta"] * (1 + 1e-6)}
+        assert not torch.allclose(selective_scan(**moved, delta_softplus=softplus, backend="kernel"), y_ref,
+                                  rtol=1e-10, atol=1e-10)
+
+
+def test_kernel_float32_matches_reference():
+    """float32 runs the kernel's own exp / softplus / sigmoid (float64 uses libm's): over a wide
+    range of delta pre-activations (about -12 .. 12) and d_state 16, as float32 PyTorch."""
+    require_kernel()
+    inputs = scan_inputs(4, 20, dim=37, n=16, seed=11, dtype=torch.float32)
+    inputs["delta"] = (inputs["delta"].detach() * 8).requires_grad_()
+    y_ref, g_ref = values_and_grads(selective_scan_ref, inputs)
+    y, g = values_and_grads(selective_scan, inputs, backend="kernel")
+    torch.testing.assert_close(y, y_ref, rtol=1e-5, atol=1e-5)
+    for key in inputs:
+        torch.testing.assert_close(g[key], g_ref[key], rtol=1e-4, atol=1e-4, msg=f"grad {key}")
+
+
+@pytest.mark.parametrize("length", [1, 3, 20])
+def test_kernel_conv_silu_matches_pytorch_float64(length):
+    """silu(causal conv) by the kernel on a view into a wider tensor (as in_proj's output)."""
+    require_kernel()
+    g = torch.Generator().manual_seed(length)
+    xz = torch.randn(3, length, 2 * 37, generator=g, dtype=torch.float64, requires_grad=True)
+    w = torch.randn(37, 1, 4, generator=g, dtype=torch.float64, requires_grad=True)
+    b = torch.randn(37, generator=g, dtype=torch.float64, requires_grad=True)
+    results = []
+    for use_kernel in (False, True):
+        for t in (xz, w, b):
+            t.grad = None
+        y = conv_silu(xz[..., :37], w, b, use_kernel)
+        (y * torch.linspace(-1, 1, y.numel(), dtype=y.dtype).reshape(y.shape)).sum().backward()
+        results.append((y.detach(), xz.grad.clone(), w.grad.clone(), b.grad.clone()))
+    for ours, ref, name in zip(results[1], results[0], ("y", "grad x", "grad w", "grad b"), strict=True):
+        torch.testing.assert_close(ours, ref, rtol=1e-10, atol=1e-10, msg=name)
+
+
+def test_kernel_block_matches_reference_block_float64():
+    """A whole residual block on the kernel path (conv op, gated scan op on views of x_proj's
+    and in_proj's outputs) against the same weights on the reference scan: outputs and every
+    gradient."""
+    require_kernel()
+    torch.manual_seed(4)
+    ref = ResidualBlock(MambaConfig(d_model=24, d_state=8, scan="ref")).double()
+    ours = ResidualBlock(MambaConfig(d_model=24, d_state=8, scan="kernel")).double()
+    ours.load_state_dict(ref.state_dict())
+    x = torch.randn(3, 20, 24, dtype=torch.float64)
+    grads = []
+    for block in (ref, ours):
+        xi = x.clone().requires_grad_()
+        out = block(xi)
+        (out * torch.linspace(-1, 1, out.numel(), dtype=out.dtype).reshape(out.shape)).sum().backward()
+        grads.append((out.detach(), xi.grad, {k: p.grad.clone() for k, p in block.named_parameters()}))
+    torch.testing.assert_close(grads[1][0], grads[0][0], rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(grads[1][1], grads[0][1], rtol=1e-9, atol=1e-9)
+    for key, value in grads[0][2].items():
+        torch.testing.assert_close(grads[1][2][key], value, rtol=1e-9, atol=1e-9, msg=f"grad {key}")
+
+
+@pytest.mark.slow
+def test_kernel_in_a_compiled_model_matches_reference():
+    """The kernel ops inside torch.compile (fake implementations, registered autograd)."""
+    require_kernel()
+    torch.manual_seed(5)
+    ref = MambaLocalizer(6, 3, d_model=32, n_layers=2, d_state=8, seq_len=10, scan="ref")
+    ours = MambaLocalizer(6, 3, d_model=32, n_layers=2, d_state=8, seq_len=10, scan="kernel")
+    ours.load_state_dict(ref.state_dict())
+    x = torch.randn(4, 10, 6)
+    outs = []
+    for module, run in ((ref, ref), (ours, torch.compile(ours))):
+        out = run(x)
+        out.square().sum().backward()
+        outs.append((out.detach(), [p.grad.clone() for p in module.parameters()]))
+    torch.testing.assert_close(outs[1][0], outs[0][0], rtol=1e-5, atol=1e-5)
+    for ours_g, ref_g in zip(outs[1][1], outs[0][1], strict=True):
+        torch.testing.assert_close(ours_g, ref_g, rtol=1e-4, atol=1e-4)
+
+
+def test_kernel_unavailable_falls_back_to_pytorch(monkeypatch):
+    """A failed build warns once and scan=kernel computes with the pure-PyTorch scan;
+    ULOC_SCAN_KERNEL=0 switches the kernel off without a warning."""
+    import torch.utils.cpp_extension as cpp
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("Ninja is required to load C++ extensions")
+
+    monkeypatch.setattr(cpp, "load", broken)
+    monkeypatch.setitem(kernel._state, "ok", None)
+    with pytest.warns(RuntimeWarning, match="could not be built.*Ninja is required"):
+        assert not kernel.load_kernel()
+    assert not kernel.available()
+    inputs = {k: v.detach() for k, v in scan_inputs(2, 9, dim=20, seed=8).items()}
+    with torch.no_grad():
+        torch.testing.assert_close(selective_scan(**inputs, delta_softplus=True, backend="kernel"),
+                                   selective_scan_ref(**inputs, delta_softplus=True), rtol=1e-10, atol=1e-10)
+    monkeypatch.setitem(kernel._state, "ok", None)
+    monkeypatch.setenv("ULOC_SCAN_KERNEL", "0")
+    assert not kernel.load_kernel()
 
 
 @pytest.mark.slow

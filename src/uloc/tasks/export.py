@@ -54,10 +54,11 @@ class ExportedLocalizer(nn.Module):
 
 
 def _eager_scans(net: nn.Module) -> None:
-    """Trace the plain-PyTorch scan (a compiled kernel or an autograd Function cannot be traced)."""
+    """Trace the plain-PyTorch scan and conv (a compiled kernel, the C++ kernel ops or an
+    autograd Function cannot be traced into a portable file)."""
     for module in net.modules():
-        if getattr(module, "scan", None) in SCANS.values():
-            module.scan = SCANS["fast"]
+        if getattr(module, "scan_name", None) in SCANS:
+            module.scan_name = "fast"
 
 
 FORMATS = {"export": "model.pt2", "torchscript": "model.pt"}

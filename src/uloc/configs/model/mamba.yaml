@@ -11,7 +11,10 @@ net:
   dt_rank: auto           # ceil(d_model / 16)
   seq_len: ${data.seq_len}
   pos_embedding: learned  # learned (the paper) | none (exact streaming at any length)
-  scan: fast              # fast (hand-written backward) | compiled (its kernels torch.compiled on their own) | ref (plain loop, autograd)
+  # kernel: the C++ CPU kernel (built on first use, ~10 s, cached; pure PyTorch on GPUs and where
+  # it cannot be built) | fast: pure PyTorch, hand-written backward | compiled: fast's loops
+  # torch.compiled on their own | ref: plain loop, autograd
+  scan: kernel
 lr: 1.0e-3
 weight_decay: 0.0         # A_log and D never get weight decay
 # torch.compile the network (inductor fuses the scan loops into C++ kernels on CPU, Triton on

@@ -14,6 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from uloc.models.mamba import kernel
 from uloc.models.mamba.scan import SCANS
 
 
@@ -32,7 +33,7 @@ class MambaConfig:
     rms_norm_eps: float = 1e-5
     bias: bool = False
     conv_bias: bool = True
-    scan: str = "fast"  # fast | compiled | ref (see uloc.models.mamba.scan.SCANS)
+    scan: str = "kernel"  # kernel | fast | compiled | ref (see uloc.models.mamba.scan.SCANS)
 
     def __post_init__(self):
         self.d_inner = self.expand * self.d_model
@@ -40,6 +41,8 @@ class MambaConfig:
             self.dt_rank = math.ceil(self.d_model / 16)
         if self.scan not in SCANS:
             raise ValueError(f"scan must be one of {'|'.join(SCANS)}, got {self.scan!r}")
+        if self.scan == "kernel":
+            kernel.load_kernel()  # before any torch.compile tracing; falls back with a warning
 
 
 def causal_conv(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
@@ -48,12 +51,24 @@ def causal_conv(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None
     faster on CPU than the depthwise convolution kernels (forward and backward).
     weight: (C, 1, K)."""
     length, k = x.shape[1], weight.shape[-1]
-    w = weight[:, 0, :]  # (C, K)
-    out = x * w[:, k - 1]
+    # (K, C), contiguous over channels: with the (C, K) view's stride-K taps inductor's kernels
+    # for this conv and its SiLU stayed scalar (a scalar exp per element)
+    w = weight[:, 0, :].t().contiguous()
+    out = x * w[k - 1]
     for j in range(1, min(k, length)):
         # tap k-1-j sees the input j steps back
-        out = out + F.pad(x[:, : length - j], (0, 0, j, 0)) * w[:, k - 1 - j]
+        out = out + F.pad(x[:, : length - j], (0, 0, j, 0)) * w[k - 1 - j]
     return out if bias is None else out + bias
+
+
+def conv_silu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, use_kernel: bool) -> torch.Tensor:
+    """``silu(causal_conv(x, weight, bias))``; with ``use_kernel``, on CPU, by the C++ kernel
+    (one pass forward and backward instead of inductor's padded copies)."""
+    if use_kernel and x.device.type == "cpu" and kernel.available() and x.dtype in (torch.float32, torch.float64):
+        if bias is None:
+            bias = x.new_zeros(x.shape[-1])
+        return torch.ops.uloc_scan.conv_silu(x, weight[:, 0, :].t().contiguous(), bias)
+    return F.silu(causal_conv(x, weight, bias))
 
 
 class RMSNorm(nn.Module):
@@ -91,7 +106,12 @@ class MambaBlock(nn.Module):
         self.A_log._no_weight_decay = True
         self.D._no_weight_decay = True
         self.out_proj = nn.Linear(ed, cfg.d_model, bias=cfg.bias)
-        self.scan = SCANS[cfg.scan]
+        self.scan_name = cfg.scan  # a name, not the function: survives pickling (DDP spawn)
+
+    def __setstate__(self, state):
+        super().__setstate__(state)
+        if self.scan_name == "kernel":  # an unpickled copy (a spawned worker) loads the kernel too
+            kernel.load_kernel()
 
     def _project(self, x: torch.Tensor):
         """x (B, L, ED) after conv+SiLU -> delta (before softplus, without bias), B, C."""
@@ -103,11 +123,12 @@ class MambaBlock(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x, z = self.in_proj(x).chunk(2, dim=-1)  # (B, L, ED) each
-        x = F.silu(causal_conv(x, self.conv1d.weight, self.conv1d.bias))  # (B, L, ED)
+        # the conv follows the scan's choice (export sets scan_name to the pure-PyTorch "fast")
+        x = conv_silu(x, self.conv1d.weight, self.conv1d.bias, self.scan_name == "kernel")  # (B, L, ED)
         delta, Bm, Cm = self._project(x)
         A = -torch.exp(self.A_log.float())  # (ED, N)
-        y = self.scan(x, delta, A, Bm, Cm, D=self.D.float(), z=z, delta_bias=self.dt_proj.bias.float(),
-                      delta_softplus=True)
+        y = SCANS[self.scan_name](x, delta, A, Bm, Cm, D=self.D.float(), z=z,
+                                  delta_bias=self.dt_proj.bias.float(), delta_softplus=True)
         return self.out_proj(y)  # (B, L, d_model)
 
     def init_state(self, batch: int, device=None, dtype=torch.float32):

@@ -36,7 +36,7 @@ class MambaLocalizer(nn.Module):
         dt_rank: int | str = "auto",
         seq_len: int = 20,
         pos_embedding: str = "learned",
-        scan: str = "fast",
+        scan: str = "kernel",
     ):
         super().__init__()
         if pos_embedding not in POS_EMBEDDINGS:

@@ -25,6 +25,8 @@ computed in float32 (or float64 when the inputs are). mamba_ssm uses (B, D, L); 
 
 Written here since no library offers a fast CPU selective scan: mamba_ssm is CUDA-only and
 mambapy materialises (B, L, D, N) tensors (~117-136 windows/s training at our sizes here).
+``backend="kernel"`` (the default ``scan`` of the model) runs CPU tensors through the optional
+C++ kernel of :mod:`uloc.models.mamba.kernel` instead: the same function, faster still.
 """
 
 from __future__ import annotations
@@ -34,6 +36,8 @@ import warnings
 
 import torch
 import torch.nn.functional as F
+
+from uloc.models.mamba import kernel
 
 
 def selective_scan_ref(u, delta, A, B, C, D=None, z=None, delta_bias=None, delta_softplus=False,
@@ -229,6 +233,8 @@ class _EagerScanFn(torch.autograd.Function):
 
 def _core(u, delta, A, B, C, backend: str):
     """C · h over the scan, without the D skip and the gate: picks the implementation."""
+    if backend == "kernel" and u.device.type == "cpu" and kernel.available():
+        return torch.ops.uloc_scan.fwd(u, delta, A, B, C)  # eager or inside a compiled model
     if torch.compiler.is_compiling():
         # a compiled model traces the loops into its graph; measured faster here than calling
         # the standalone compiled kernels between graph pieces (709 vs 549 windows/s training)
@@ -250,10 +256,24 @@ def selective_scan(u, delta, A, B, C, D=None, z=None, delta_bias=None, delta_sof
                    backend: str = "eager"):
     """Fast selective scan with ``selective_scan_ref``'s semantics and signature.
 
-    ``backend``: ``eager`` (no compiler needed) or ``compiled`` (torch.compile'd kernels, eager
-    when compiling is impossible). Inside a compiled model the loops are traced either way."""
+    ``backend``: ``eager`` (no compiler needed), ``compiled`` (torch.compile'd kernels, eager
+    when compiling is impossible; inside a compiled model the loops are traced either way) or
+    ``kernel`` (the C++ CPU kernel of :mod:`uloc.models.mamba.kernel` for CPU tensors, loaded by
+    :func:`~uloc.models.mamba.kernel.load_kernel` beforehand; otherwise as ``eager``)."""
     compute = torch.float64 if u.dtype == torch.float64 else torch.float32
     dtype_in = u.dtype
+    if (backend == "kernel" and u.device.type == "cpu" and kernel.available() and delta_softplus
+            and D is not None and z is not None and delta_bias is not None):
+        # the Mamba mixer's whole scan (softplus, skip, gate) in one C++ op; B, C and z may be
+        # views with unit stride in the last dimension
+        def rows(t):
+            t = t.to(compute)
+            return t if t.stride(-1) == 1 else t.contiguous()
+
+        y = torch.ops.uloc_scan.gated_fwd(
+            u.to(compute).contiguous(), delta.to(compute).contiguous(), A.to(compute).contiguous(), rows(B),
+            rows(C), D.to(compute).contiguous(), rows(z), delta_bias.to(compute).contiguous())
+        return y.to(dtype_in)
     u, delta, A, B, C = (t.to(compute).contiguous() for t in (u, delta, A, B, C))
     if delta_bias is not None:
         delta = delta + delta_bias.to(compute)
@@ -271,5 +291,6 @@ def selective_scan(u, delta, A, B, C, D=None, z=None, delta_bias=None, delta_sof
 SCANS = {
     "fast": selective_scan,
     "compiled": functools.partial(selective_scan, backend="compiled"),
+    "kernel": functools.partial(selective_scan, backend="kernel"),
     "ref": selective_scan_ref,
 }
