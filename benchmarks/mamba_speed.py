@@ -2,11 +2,17 @@
 
     pip install -e .[bench]          # mambapy 1.2.0, the paper's implementation
     python benchmarks/mamba_speed.py [--json] [--batch 64] [--infer-batch 512] [--seconds 8]
+                                     [--scan kernel] [--compare-scan fast|none]
 
 Same model, same size, same function on both sides: Linear(20 -> 128) + ReLU, + position
 embedding, 4 Mamba blocks (d_model 128, d_state 16, expand 2, d_conv 4), ReLU, Linear(128 -> 6);
 training = forward + MSE + backward + Adam step on a batch of windows of S = 20 steps; inference =
 forward under no_grad. Reports windows per second (median of repeated timed blocks).
+
+Ours is measured with ``--scan`` (default ``kernel``: the C++ CPU kernel, built on first use;
+the JSON's ``kernel`` says whether it was loaded or the pure-PyTorch fallback ran) and, in the
+same run, with ``--compare-scan`` (default ``fast``: the pure-PyTorch scan, no compiler needed
+when eager).
 """
 
 from __future__ import annotations
@@ -21,7 +27,7 @@ import time
 import torch
 from torch import nn
 
-from uloc.models.mamba import MambaLocalizer
+from uloc.models.mamba import MambaLocalizer, kernel
 
 
 class MambapyLocalizer(nn.Module):
@@ -89,6 +95,24 @@ def measure(net: nn.Module, batch: int, infer_batch: int, seq_len: int, n_in: in
     return batch / t_train, infer_batch / t_infer
 
 
+def measure_ours(net: nn.Module, sizes, compile: bool) -> dict:
+    """Eager and (when ``compile``) compiled windows/s; ``train/infer_windows_per_s`` the best."""
+    result = {}
+    result["eager_train_windows_per_s"], result["eager_infer_windows_per_s"] = measure(net, *sizes)
+    result["compiled"] = False
+    result["train_windows_per_s"] = result["eager_train_windows_per_s"]
+    result["infer_windows_per_s"] = result["eager_infer_windows_per_s"]
+    if compile:
+        try:
+            train, infer = measure(net, *sizes, compile=True)
+            result.update(compiled=True, compiled_train_windows_per_s=train, compiled_infer_windows_per_s=infer,
+                          train_windows_per_s=max(train, result["train_windows_per_s"]),
+                          infer_windows_per_s=max(infer, result["infer_windows_per_s"]))
+        except Exception as exc:  # no compiler here: report the eager numbers
+            result["compile_error"] = f"{type(exc).__name__}: {str(exc).splitlines()[0][:200] if str(exc) else ''}"
+    return result
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--json", action="store_true", help="print one JSON line")
@@ -97,7 +121,8 @@ def main(argv=None):
     ap.add_argument("--seq-len", type=int, default=20)
     ap.add_argument("--seconds", type=float, default=8.0, help="timed seconds per measurement")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
-    ap.add_argument("--scan", default="fast", help="our scan implementation")
+    ap.add_argument("--scan", default="kernel", help="our scan implementation (the headline numbers)")
+    ap.add_argument("--compare-scan", default="fast", help="a second scan measured in the same run, or none")
     ap.add_argument("--no-mambapy", action="store_true", help="skip the mambapy side")
     ap.add_argument("--no-compile", action="store_true", help="measure our model eagerly only")
     args = ap.parse_args(argv)
@@ -116,19 +141,13 @@ def main(argv=None):
         "cpu": platform.processor() or platform.machine(),
         "scan": args.scan,
     }
+    result["kernel"] = kernel.available()
     sizes = (args.batch, args.infer_batch, args.seq_len, n_in, n_out, args.seconds)
-    result["eager_train_windows_per_s"], result["eager_infer_windows_per_s"] = measure(ours, *sizes)
-    result["compiled"] = False
-    result["train_windows_per_s"] = result["eager_train_windows_per_s"]
-    result["infer_windows_per_s"] = result["eager_infer_windows_per_s"]
-    if not args.no_compile:
-        try:
-            train, infer = measure(ours, *sizes, compile=True)
-            result.update(compiled=True, compiled_train_windows_per_s=train, compiled_infer_windows_per_s=infer,
-                          train_windows_per_s=max(train, result["train_windows_per_s"]),
-                          infer_windows_per_s=max(infer, result["infer_windows_per_s"]))
-        except Exception as exc:  # no compiler here: report the eager numbers
-            result["compile_error"] = f"{type(exc).__name__}: {str(exc).splitlines()[0][:200] if str(exc) else ''}"
+    result.update(measure_ours(ours, sizes, not args.no_compile))
+    if args.compare_scan != "none":
+        other = MambaLocalizer(n_in, n_out, seq_len=args.seq_len, scan=args.compare_scan)
+        result["compare_scan"] = args.compare_scan
+        result.update({f"compare_{k}": v for k, v in measure_ours(other, sizes, not args.no_compile).items()})
     if not args.no_mambapy:
         try:
             theirs = MambapyLocalizer(n_in, n_out, seq_len=args.seq_len)
@@ -142,15 +161,20 @@ def main(argv=None):
         print(json.dumps(result))
         return
     print(f"Mamba localizer, {params:,} parameters, S={args.seq_len}, {result['threads']} threads, torch {torch.__version__}")
-    print(f"{'':<16} {'train w/s':>12} {'infer w/s':>12}   (train batch {args.batch}, infer batch {args.infer_batch})")
-    print(f"{'uloc eager':<16} {result['eager_train_windows_per_s']:>12.0f} {result['eager_infer_windows_per_s']:>12.0f}")
-    if result.get("compiled"):
-        print(f"{'uloc compiled':<16} {result['compiled_train_windows_per_s']:>12.0f} {result['compiled_infer_windows_per_s']:>12.0f}")
-    elif "compile_error" in result:
-        print(f"(torch.compile unavailable: {result['compile_error']})")
+    print(f"{'':<26} {'train w/s':>12} {'infer w/s':>12}   (train batch {args.batch}, infer batch {args.infer_batch})")
+    rows = [(args.scan, "")] + ([(args.compare_scan, "compare_")] if args.compare_scan != "none" else [])
+    for scan, prefix in rows:
+        label = f"{scan} (fallback)" if scan == "kernel" and not result["kernel"] else scan
+        print(f"{'uloc ' + label + ' eager':<26} {result[prefix + 'eager_train_windows_per_s']:>12.0f} "
+              f"{result[prefix + 'eager_infer_windows_per_s']:>12.0f}")
+        if result.get(prefix + "compiled"):
+            print(f"{'uloc ' + label + ' compiled':<26} {result[prefix + 'compiled_train_windows_per_s']:>12.0f} "
+                  f"{result[prefix + 'compiled_infer_windows_per_s']:>12.0f}")
+        elif prefix + "compile_error" in result:
+            print(f"(torch.compile unavailable: {result[prefix + 'compile_error']})")
     if "mambapy_train_windows_per_s" in result:
-        print(f"{'mambapy 1.2.0':<16} {result['mambapy_train_windows_per_s']:>12.0f} {result['mambapy_infer_windows_per_s']:>12.0f}")
-        print(f"{'speedup (best)':<16} {result['train_speedup']:>11.1f}x {result['infer_speedup']:>11.1f}x")
+        print(f"{'mambapy 1.2.0':<26} {result['mambapy_train_windows_per_s']:>12.0f} {result['mambapy_infer_windows_per_s']:>12.0f}")
+        print(f"{'speedup (' + args.scan + ', best)':<26} {result['train_speedup']:>11.1f}x {result['infer_speedup']:>11.1f}x")
 
 
 if __name__ == "__main__":
