@@ -7,7 +7,8 @@
 Same model, same size, same function on both sides: Linear(20 -> 128) + ReLU, + position
 embedding, 4 Mamba blocks (d_model 128, d_state 16, expand 2, d_conv 4), ReLU, Linear(128 -> 6);
 training = forward + MSE + backward + Adam step on a batch of windows of S = 20 steps; inference =
-forward under no_grad. Reports windows per second (median of repeated timed blocks).
+forward under no_grad. Reports windows per second: the median of ~0.5 s timed blocks, taken in
+turns across all the implementations (so that a drift of the machine's speed hits them alike).
 
 Ours is measured with ``--scan`` (default ``kernel``: the C++ CPU kernel, built on first use;
 the JSON's ``kernel`` says whether it was loaded or the pure-PyTorch fallback ran) and, in the
@@ -47,70 +48,80 @@ class MambapyLocalizer(nn.Module):
         return self.head(torch.relu(self.mamba(h)))
 
 
-def timed(fn, seconds: float, warmup: int = 3) -> float:
-    """Median seconds per call over blocks of calls filling ``seconds``."""
-    for _ in range(warmup):
-        fn()
-    t0 = time.perf_counter()
-    fn()
-    once = max(time.perf_counter() - t0, 1e-6)
-    per_block = max(1, int(0.5 / once))
-    samples = []
-    end = time.perf_counter() + seconds
-    while time.perf_counter() < end or len(samples) < 3:
-        t0 = time.perf_counter()
-        for _ in range(per_block):
-            fn()
-        samples.append((time.perf_counter() - t0) / per_block)
-    return statistics.median(samples)
+class Variant:
+    """One implementation's training step and inference call on fixed random batches."""
 
+    def __init__(self, name: str, net: nn.Module, sizes, compile: bool = False):
+        batch, infer_batch, seq_len, n_in, n_out = sizes
+        torch.manual_seed(0)
+        self.name, self.net = name, net
+        self.model = torch.compile(net) if compile else net
+        self.x, self.y = torch.rand(batch, seq_len, n_in), torch.rand(batch, seq_len, n_out)
+        self.xi = torch.rand(infer_batch, seq_len, n_in)
+        # the same fused Adam on every side (what UWBLocalizer uses)
+        self.opt = torch.optim.Adam(net.parameters(), lr=1e-3, fused=True)
+        self.windows = {"train": batch, "infer": infer_batch}
 
-def measure(net: nn.Module, batch: int, infer_batch: int, seq_len: int, n_in: int, n_out: int, seconds: float,
-            compile: bool = False):
-    """(training, inference) windows/s of ``net``; ``compile``: torch.compile it first (the
-    compile time is excluded: it is paid once per run)."""
-    torch.manual_seed(0)
-    fused = True  # the same fused Adam on both sides (what UWBLocalizer uses)
-    model = torch.compile(net) if compile else net
-    x = torch.rand(batch, seq_len, n_in)
-    y = torch.rand(batch, seq_len, n_out)
-    opt = torch.optim.Adam(net.parameters(), lr=1e-3, fused=fused)
-
-    def train_step():
-        opt.zero_grad(set_to_none=True)
-        loss = nn.functional.mse_loss(model(x), y)
+    def train(self):
+        self.opt.zero_grad(set_to_none=True)
+        loss = nn.functional.mse_loss(self.model(self.x), self.y)
         loss.backward()
-        opt.step()
+        self.opt.step()
 
-    xi = torch.rand(infer_batch, seq_len, n_in)
-
-    def infer():
+    def infer(self):
         with torch.no_grad():
-            model(xi)
-
-    net.train()
-    t_train = timed(train_step, seconds)
-    net.eval()
-    t_infer = timed(infer, seconds)
-    return batch / t_train, infer_batch / t_infer
+            self.model(self.xi)
 
 
-def measure_ours(net: nn.Module, sizes, compile: bool) -> dict:
-    """Eager and (when ``compile``) compiled windows/s; ``train/infer_windows_per_s`` the best."""
-    result = {}
-    result["eager_train_windows_per_s"], result["eager_infer_windows_per_s"] = measure(net, *sizes)
-    result["compiled"] = False
-    result["train_windows_per_s"] = result["eager_train_windows_per_s"]
-    result["infer_windows_per_s"] = result["eager_infer_windows_per_s"]
+def interleaved(variants: list[Variant], phase: str, seconds: float, block: float = 0.5) -> dict[str, float]:
+    """Windows/s of each variant in ``phase`` (train | infer): after a warm-up (which pays any
+    compile time), timed blocks of ~``block`` s taken in turn, variant after variant, until each
+    has ``seconds`` of them; the median block. Taking turns makes the comparison fair on a
+    machine whose speed drifts over minutes."""
+    calls, per_block, samples = {}, {}, {}
+    for v in variants:
+        v.net.train(phase == "train")
+        fn = v.train if phase == "train" else v.infer
+        for _ in range(3):
+            fn()
+        t0 = time.perf_counter()
+        fn()
+        calls[v.name] = fn
+        per_block[v.name] = max(1, int(block / max(time.perf_counter() - t0, 1e-6)))
+        samples[v.name] = []
+    rounds = max(3, int(seconds / block))
+    for _ in range(rounds):
+        for v in variants:
+            t0 = time.perf_counter()
+            for _ in range(per_block[v.name]):
+                calls[v.name]()
+            samples[v.name].append((time.perf_counter() - t0) / per_block[v.name])
+    return {v.name: v.windows[phase] / statistics.median(samples[v.name]) for v in variants}
+
+
+def build_variants(label: str, net: nn.Module, sizes, compile: bool, result: dict) -> list[Variant]:
+    """``label`` eager and (when ``compile`` and possible) compiled; a compile failure is
+    recorded in ``result`` and the eager numbers stand."""
+    variants = [Variant(f"{label}eager", net, sizes)]
     if compile:
         try:
-            train, infer = measure(net, *sizes, compile=True)
-            result.update(compiled=True, compiled_train_windows_per_s=train, compiled_infer_windows_per_s=infer,
-                          train_windows_per_s=max(train, result["train_windows_per_s"]),
-                          infer_windows_per_s=max(infer, result["infer_windows_per_s"]))
-        except Exception as exc:  # no compiler here: report the eager numbers
-            result["compile_error"] = f"{type(exc).__name__}: {str(exc).splitlines()[0][:200] if str(exc) else ''}"
-    return result
+            v = Variant(f"{label}compiled", net, sizes, compile=True)
+            v.train()  # compiles here, or fails
+            variants.append(v)
+        except Exception as exc:  # no compiler here
+            result[f"{label}compile_error"] = f"{type(exc).__name__}: {str(exc).splitlines()[0][:200] if str(exc) else ''}"
+    return variants
+
+
+def summarize(label: str, speeds: dict[str, dict[str, float]], result: dict) -> None:
+    """``<label>eager_*``, ``<label>compiled_*`` and the better of the two as ``<label>train/infer_windows_per_s``."""
+    result[f"{label}compiled"] = f"{label}compiled" in speeds["train"]
+    for phase in ("train", "infer"):
+        for mode in ("eager", "compiled"):
+            if f"{label}{mode}" in speeds[phase]:
+                result[f"{label}{mode}_{phase}_windows_per_s"] = speeds[phase][f"{label}{mode}"]
+        result[f"{label}{phase}_windows_per_s"] = max(
+            value for key, value in speeds[phase].items() if key in (f"{label}eager", f"{label}compiled"))
 
 
 def main(argv=None):
@@ -119,7 +130,7 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=64, help="training batch (windows)")
     ap.add_argument("--infer-batch", type=int, default=512, help="inference batch (windows)")
     ap.add_argument("--seq-len", type=int, default=20)
-    ap.add_argument("--seconds", type=float, default=8.0, help="timed seconds per measurement")
+    ap.add_argument("--seconds", type=float, default=8.0, help="timed seconds per implementation and phase")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     ap.add_argument("--scan", default="kernel", help="our scan implementation (the headline numbers)")
     ap.add_argument("--compare-scan", default="fast", help="a second scan measured in the same run, or none")
@@ -142,19 +153,26 @@ def main(argv=None):
         "scan": args.scan,
     }
     result["kernel"] = kernel.available()
-    sizes = (args.batch, args.infer_batch, args.seq_len, n_in, n_out, args.seconds)
-    result.update(measure_ours(ours, sizes, not args.no_compile))
+    sizes = (args.batch, args.infer_batch, args.seq_len, n_in, n_out)
+    variants = build_variants("", ours, sizes, not args.no_compile, result)
     if args.compare_scan != "none":
         other = MambaLocalizer(n_in, n_out, seq_len=args.seq_len, scan=args.compare_scan)
         result["compare_scan"] = args.compare_scan
-        result.update({f"compare_{k}": v for k, v in measure_ours(other, sizes, not args.no_compile).items()})
+        variants += build_variants("compare_", other, sizes, not args.no_compile, result)
     if not args.no_mambapy:
         try:
             theirs = MambapyLocalizer(n_in, n_out, seq_len=args.seq_len)
         except ImportError:
             sys.exit("mambapy is not installed: pip install -e .[bench] (or pass --no-mambapy)")
         result["mambapy_params"] = sum(p.numel() for p in theirs.parameters())
-        result["mambapy_train_windows_per_s"], result["mambapy_infer_windows_per_s"] = measure(theirs, *sizes)
+        variants.append(Variant("mambapy_", theirs, sizes))
+    speeds = {phase: interleaved(variants, phase, args.seconds) for phase in ("train", "infer")}
+    summarize("", speeds, result)
+    if args.compare_scan != "none":
+        summarize("compare_", speeds, result)
+    if not args.no_mambapy:
+        result["mambapy_train_windows_per_s"] = speeds["train"]["mambapy_"]
+        result["mambapy_infer_windows_per_s"] = speeds["infer"]["mambapy_"]
         result["train_speedup"] = result["train_windows_per_s"] / result["mambapy_train_windows_per_s"]
         result["infer_speedup"] = result["infer_windows_per_s"] / result["mambapy_infer_windows_per_s"]
     if args.json:
