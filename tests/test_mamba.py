@@ -4,14 +4,16 @@ mambapy's block, and streaming."""
 from __future__ import annotations
 
 import os
+import pickle
 import shutil
+import warnings
 
 import pytest
 import torch
 
 from uloc.models.mamba import MambaLocalizer, kernel, selective_scan, selective_scan_ref
 from uloc.models.mamba import scan as S
-from uloc.models.mamba.block import MambaConfig, ResidualBlock, conv_silu
+from uloc.models.mamba.block import MambaBlock, MambaConfig, ResidualBlock, conv_silu
 from uloc.models.mamba.localizer import RollingWindow
 
 
@@ -202,7 +204,18 @@ def test_kernel_unavailable_falls_back_to_pytorch(monkeypatch):
                                    selective_scan_ref(**inputs, delta_softplus=True), rtol=1e-10, atol=1e-10)
     monkeypatch.setitem(kernel._state, "ok", None)
     monkeypatch.setenv("ULOC_SCAN_KERNEL", "0")
-    assert not kernel.load_kernel()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert not kernel.load_kernel()
+
+
+def test_unpickled_block_loads_the_kernel(monkeypatch):
+    """A block sent to a spawned worker (pickled: no __init__ there) loads the kernel itself."""
+    require_kernel()
+    data = pickle.dumps(MambaBlock(MambaConfig(d_model=8, d_state=4)))
+    monkeypatch.setitem(kernel._state, "ok", None)  # as in a fresh process
+    block = pickle.loads(data)
+    assert block.scan_name == "kernel" and kernel.available()
 
 
 @pytest.mark.slow

@@ -55,6 +55,10 @@ def _flags() -> list[str]:
 
 
 def _register() -> None:
+    """Fake implementations and autograd for the ops; once per process."""
+    if _state.get("registered"):
+        return
+    _state["registered"] = True
     @torch.library.register_fake("uloc_scan::fwd")
     def _fwd_fake(u, delta, A, B, C):
         return torch.empty_like(u)
