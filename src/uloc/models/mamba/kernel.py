@@ -23,6 +23,7 @@ The ops (``torch.ops.uloc_scan.fwd`` / ``gated_fwd`` / ``conv_silu`` and their `
 from __future__ import annotations
 
 import hashlib
+import logging
 import os
 import platform
 import warnings
@@ -33,6 +34,7 @@ import torch
 SOURCE = Path(__file__).with_name("csrc") / "scan_cpu.cpp"
 
 _state: dict[str, object] = {"ok": None}
+log = logging.getLogger(__name__)
 
 
 def _cpu_tag() -> str:
@@ -58,7 +60,7 @@ def _register() -> None:
     """Fake implementations and autograd for the ops; once per process."""
     if _state.get("registered"):
         return
-    _state["registered"] = True
+
     @torch.library.register_fake("uloc_scan::fwd")
     def _fwd_fake(u, delta, A, B, C):
         return torch.empty_like(u)
@@ -102,6 +104,7 @@ def _register() -> None:
         return torch.ops.uloc_scan.conv_silu_bwd(g.contiguous(), *ctx.saved_tensors)
 
     torch.library.register_autograd("uloc_scan::conv_silu", conv_backward, setup_context=setup_context)
+    _state["registered"] = True
 
 
 def load_kernel() -> bool:
@@ -114,11 +117,12 @@ def load_kernel() -> bool:
         try:
             from torch.utils.cpp_extension import load
 
+            log.info("selective scan: loading the C++ CPU kernel (a machine's first use builds it, ~10 s)")
             load(name=f"uloc_scan_cpu_{_cpu_tag()}", sources=[str(SOURCE)], extra_cflags=_flags(),
                  extra_ldflags=["-fopenmp"], is_python_module=False, verbose=False)
             _register()
             _state["ok"] = True
-        except Exception as exc:  # pragma: no cover - depends on the machine's toolchain
+        except Exception as exc:  # no compiler, no ninja, no OpenMP, a compile error
             first = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else ""
             warnings.warn(f"selective scan: the C++ CPU kernel could not be built ({type(exc).__name__}: "
                           f"{first}); scan=kernel runs the pure-PyTorch scan", RuntimeWarning, stacklevel=2)
