@@ -170,15 +170,17 @@ def _gated_cost(X, ranges, anchors, scale, offset, cfg: GOConfig) -> float:
     return float(np.minimum(r**2, cfg.outlier_gate**2).sum())
 
 
-def _map_start(X, t, ranges, anchors, alternatives, scale, offset, cfg: GOConfig, ground):
+def _map_start(X, t, ranges, anchors, init, alternatives, scale, offset, cfg: GOConfig, ground):
     """X, or the on-map solution from an alternative start that explains the ranges at least as
-    well when X lies off the map (see ``GOConfig.map_start``); alternatives: (T, tags, 3) starts
-    for this window."""
+    well when X lies off the map (see ``GOConfig.map_start``); init, alternatives: this window's
+    first start and further starts, (T, tags, 3) each."""
     off = lambda P: float(np.median(ground.distance(P[..., :2].reshape(-1, 2))))  # noqa: E731
     if off(X) <= cfg.map_start:
         return X
     best, best_cost = X, _gated_cost(X, ranges, anchors, scale, offset, cfg)
     for start in alternatives:
+        if np.array_equal(start, init):
+            continue  # mostly: without an anchor this window does not hear; adds nothing
         Y = solve_window(t, ranges, anchors, start, scale, offset, cfg, ground)
         if off(Y) <= cfg.map_near:
             cost = _gated_cost(Y, ranges, anchors, scale, offset, cfg)
@@ -208,9 +210,8 @@ def graph_optimize(t, ranges, anchors, init, scale=None, offset=None, cfg: GOCon
         e = min(s + cfg.window, T)
         X = solve_window(t[s:e], ranges[s:e], anchors, out[s:e], scale, offset, cfg, ground)
         if cfg.map_start is not None and alternatives:
-            # a start equal to the first one here (mostly: an anchor this window does not hear) adds nothing
-            starts_here = [a[s:e] for a in alternatives if not np.array_equal(a[s:e], init[s:e])]
-            X = _map_start(X, t[s:e], ranges[s:e], anchors, starts_here, scale, offset, cfg, ground)
+            X = _map_start(X, t[s:e], ranges[s:e], anchors, init[s:e], [a[s:e] for a in alternatives],
+                           scale, offset, cfg, ground)
         out[s:e] = X
         if progress is not None:
             progress(i + 1, len(starts))
