@@ -70,14 +70,6 @@ def _register() -> None:
         return (torch.empty_like(u), torch.empty_like(u), torch.empty_like(A), B.new_empty(B.shape),
                 C.new_empty(C.shape))
 
-    def setup_context(ctx, inputs, output):
-        ctx.save_for_backward(*inputs)
-
-    def backward(ctx, gy):
-        return torch.ops.uloc_scan.bwd(gy.contiguous(), *ctx.saved_tensors)
-
-    torch.library.register_autograd("uloc_scan::fwd", backward, setup_context=setup_context)
-
     @torch.library.register_fake("uloc_scan::gated_fwd")
     def _gated_fake(u, dt, A, B, C, D, z, delta_bias):
         return torch.empty_like(u)
@@ -87,11 +79,6 @@ def _register() -> None:
         return (torch.empty_like(u), torch.empty_like(u), torch.empty_like(A), B.new_empty(B.shape),
                 C.new_empty(C.shape), torch.empty_like(D), z.new_empty(z.shape), torch.empty_like(delta_bias))
 
-    def gated_backward(ctx, gy):
-        return torch.ops.uloc_scan.gated_bwd(gy.contiguous(), *ctx.saved_tensors)
-
-    torch.library.register_autograd("uloc_scan::gated_fwd", gated_backward, setup_context=setup_context)
-
     @torch.library.register_fake("uloc_scan::conv_silu")
     def _conv_fake(x, w, bias):
         return x.new_empty(x.shape)
@@ -100,10 +87,15 @@ def _register() -> None:
     def _conv_bwd_fake(g, x, w, bias):
         return x.new_empty(x.shape), torch.empty_like(w), torch.empty_like(bias)
 
-    def conv_backward(ctx, g):
-        return torch.ops.uloc_scan.conv_silu_bwd(g.contiguous(), *ctx.saved_tensors)
+    # each forward op saves its inputs; its backward op takes (grad, *inputs)
+    def setup_context(ctx, inputs, output):
+        ctx.save_for_backward(*inputs)
 
-    torch.library.register_autograd("uloc_scan::conv_silu", conv_backward, setup_context=setup_context)
+    for forward, backward in (("fwd", "bwd"), ("gated_fwd", "gated_bwd"), ("conv_silu", "conv_silu_bwd")):
+        op = getattr(torch.ops.uloc_scan, backward)
+        torch.library.register_autograd(
+            f"uloc_scan::{forward}", lambda ctx, g, op=op: op(g.contiguous(), *ctx.saved_tensors),
+            setup_context=setup_context)
     _state["registered"] = True
 
 
