@@ -76,6 +76,36 @@ def test_height_and_speed_priors_help_where_few_anchors_are_heard():
     np.testing.assert_allclose(off_map, plain, atol=0.01)  # solver tolerance; the prior moves it metres
 
 
+def test_learned_prior_fills_a_few_anchor_stretch_and_yields_to_the_ranges():
+    _, anchors, t, pos, ranges = simulate(rows=800, seed=4)
+    heard = (ranges > 0).any(1).sum(0)
+    few = few_anchor_stretch(ranges, 300, 500, np.argsort(heard)[-1:])  # one anchor heard
+    init = np.stack([multilaterate(few[:, k], anchors)[0] for k in range(2)], 1)
+    rng = np.random.default_rng(0)
+    learned = pos + rng.normal(0.0, 0.5, pos.shape)  # a learner good to 0.5 m per axis
+    learned[:20] = np.nan  # no window ends there yet: no factor
+    cfg = GOConfig(sigma_learned=1.0)
+    plain = graph_optimize(t, few, anchors, init)
+    hybrid = graph_optimize(t, few, anchors, init, cfg=cfg, learned=learned)
+    stretch, rest = slice(300, 500), slice(20, 300)
+    e_plain, e_hybrid = rmse_mid(plain[stretch], pos[stretch]), rmse_mid(hybrid[stretch], pos[stretch])
+    assert e_hybrid < 0.25 * e_plain and e_hybrid < 1.0, (e_hybrid, e_plain)  # 3.6 m -> 0.7 m
+    # where the anchors are heard a learner 40 m off (a place it knows, off its map) moves GO by
+    # centimetres: the robust prior's pull is bounded and the ranges outvote it
+    wrong = pos + np.array([40.0, 0.0, 0.0])
+    pulled = graph_optimize(t, ranges, anchors, init, cfg=cfg, learned=wrong)
+    alone = graph_optimize(t, ranges, anchors, init)
+    assert rmse_mid(pulled[rest], pos[rest]) < rmse_mid(alone[rest], pos[rest]) + 0.1
+    # no learned positions at all: the plain solution (to the solver's tolerance in the one-anchor
+    # stretch, where the problem is flat; the prior moves it metres)
+    none = graph_optimize(t, few, anchors, init, cfg=cfg, learned=np.full_like(pos, np.nan))
+    np.testing.assert_allclose(none, plain, atol=0.1)
+    with pytest.raises(ValueError, match="learned"):
+        graph_optimize(t, few, anchors, init, cfg=cfg)
+    with pytest.raises(ValueError, match="learned"):
+        graph_optimize(t, few, anchors, init, cfg=cfg, learned=pos[:10])
+
+
 def test_ground_map_is_the_nearest_training_height_on_the_map_only():
     ground = GroundMap(np.array([[0.0, 0, 1], [10, 0, 5], [np.nan, 0, 0]]), max_distance=10.0)
     np.testing.assert_allclose(ground(np.array([[1.0, 1], [9, -2], [100, 0]])), [1, 5, np.nan])
@@ -192,36 +222,49 @@ def test_baseline_cli_writes_metrics_and_mlflow(tmp_path):
     assert run.data.metrics["test/rmse"] == pytest.approx(out["test/rmse"])
 
 
-@pytest.mark.slow
-def test_fuse_takes_geometry_off_the_training_map(tmp_path):
-    """fuse: radius 0 -> every window geometric (the baseline's RMSE), a huge radius -> the
-    learner's, no well-posed window -> the learner's; the default rule lies in between and is
-    scored and logged like fit."""
+def _uloc_cli(cwd):
     import subprocess
     import sys
 
-    from conftest import TINY_SIM
-
     env = {k: v for k, v in os.environ.items() if k != "ULOC_DEBUG"}
-    data = [a for a in TINY_SIM if a.startswith("data")]
 
     def uloc(*args):
-        res = subprocess.run([sys.executable, "-m", "uloc", *args], cwd=tmp_path, env=env, capture_output=True,
+        res = subprocess.run([sys.executable, "-m", "uloc", *args], cwd=cwd, env=env, capture_output=True,
                              text=True, timeout=600)
         assert res.returncode == 0, res.stderr[-3000:]
         return res
 
-    uloc("fit", "model=gru", *TINY_SIM, "hydra.run.dir=fit")
-    uloc("baseline", "method=multilateration", *data, "hydra.run.dir=geo")
-    learned = json.loads((tmp_path / "fit" / "metrics.json").read_text())
+    return uloc
+
+
+@pytest.fixture(scope="module")
+def gru_fit(tmp_path_factory):
+    """A tiny GRU fit on simulated data (its run folder, with predictions.csv and sim_data/)."""
+    from conftest import TINY_SIM
+
+    root = tmp_path_factory.mktemp("gru_fit")
+    _uloc_cli(root)("fit", "model=gru", *TINY_SIM, "hydra.run.dir=fit")
+    return root / "fit"
+
+
+@pytest.mark.slow
+def test_fuse_takes_geometry_off_the_training_map(tmp_path, gru_fit):
+    """fuse: radius 0 -> every window geometric (the baseline's RMSE), a huge radius -> the
+    learner's, no well-posed window -> the learner's; the default rule lies in between and is
+    scored and logged like fit."""
+    from conftest import TINY_SIM
+
+    data = [a for a in TINY_SIM if a.startswith("data")] + [f"data.root={gru_fit / 'sim_data'}"]
+    _uloc_cli(tmp_path)("baseline", "method=multilateration", *data, "hydra.run.dir=geo")
+    learned = json.loads((gru_fit / "metrics.json").read_text())
     geo = json.loads((tmp_path / "geo" / "metrics.json").read_text())
     out = {}
     from uloc.tasks.fuse import fuse
 
     for radius, frac in (("0", "0"), ("1e9", "0"), ("null", "0.95"), ("0", "1.01")):
         cfg = compose_cfg(tmp_path / f"fuse_{radius}_{frac}", [
-            f"learned={tmp_path / 'fit' / 'predictions.csv'}", f"geometry={tmp_path / 'geo' / 'predictions.csv'}",
-            *data, f"data.root={tmp_path / 'fit' / 'sim_data'}", f"radius={radius}", f"min_heard_frac={frac}"], "fuse")
+            f"learned={gru_fit / 'predictions.csv'}", f"geometry={tmp_path / 'geo' / 'predictions.csv'}",
+            *data, f"radius={radius}", f"min_heard_frac={frac}"], "fuse")
         out[radius if frac != "1.01" else "never_posed"], _ = fuse(cfg)
     assert out["0"]["fuse/frac_geometry"] == 1.0
     assert out["0"]["test/rmse"] == pytest.approx(geo["test/rmse"], rel=1e-6)
@@ -233,6 +276,36 @@ def test_fuse_takes_geometry_off_the_training_map(tmp_path):
     runs = client.search_runs([e.experiment_id for e in client.search_experiments()], "tags.task = 'fuse'")
     assert len(runs) == 4 and {r.data.tags["model"] for r in runs} == {"gru+multilateration"}
     assert (tmp_path / "fuse_null_0.95" / "out" / "metrics.json").is_file()
+
+
+@pytest.mark.slow
+def test_baseline_go_with_a_learned_prior_is_tagged_and_checked(tmp_path, gru_fit):
+    """baseline method=go learned=<fit run>/predictions.csv: a GO run tagged go+<model> with the
+    seed given; a file of other windows, a missing sigma or another method: one-line errors."""
+    from conftest import TINY_SIM
+
+    from uloc.errors import ULocError
+    from uloc.tasks.baseline import baseline
+
+    data = [a for a in TINY_SIM if a.startswith("data")] + [f"data.root={gru_fit / 'sim_data'}"]
+    learned = gru_fit / "predictions.csv"
+    cfg = compose_cfg(tmp_path / "hybrid", ["method=go", *data, f"learned={learned}", "seed=3"], "baseline")
+    metrics, _ = baseline(cfg)
+    plain, _ = baseline(compose_cfg(tmp_path / "plain", ["method=go", *data], "baseline"))
+    assert np.isfinite(metrics["test/rmse"]) and metrics["test/rmse"] != plain["test/rmse"]
+    client = mlflow.MlflowClient(os.environ["MLFLOW_TRACKING_URI"])
+    runs = client.search_runs([e.experiment_id for e in client.search_experiments()], "tags.task = 'baseline'")
+    assert {(r.data.tags["model"], r.data.tags["seed"]) for r in runs} == {("go+gru", "3"), ("go", "0")}
+    short = tmp_path / "short.csv"
+    pd.read_csv(learned).iloc[:-5].to_csv(short, index=False)
+    bad = {"its windows differ": [f"learned={short}"],
+           "needs go.sigma_learned": [f"learned={learned}", "go.sigma_learned=null"],
+           "not found": [f"learned={tmp_path / 'nope.csv'}"]}
+    for message, overrides in bad.items():
+        with pytest.raises(ULocError, match=message):
+            baseline(compose_cfg(tmp_path / "bad", ["method=go", *data, *overrides], "baseline"))
+    with pytest.raises(ULocError, match="prior of method=go"):
+        baseline(compose_cfg(tmp_path / "bad", ["method=multilateration", *data, f"learned={learned}"], "baseline"))
 
 
 def test_interpolate_gaps_moves_through_unsolved_steps():

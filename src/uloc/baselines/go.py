@@ -60,6 +60,15 @@ class GOConfig:
     # map because the vehicle is (an uncovered drive) where it is
     map_start: float | None = None
     map_near: float = 10.0
+    # learned prior (None: off): each tag's position tied to a learned model's estimate at that
+    # step (``graph_optimize(..., learned=...)``; the CLI reads a fit run's predictions.csv),
+    # whitened by sigma_learned m, with a Huber loss of threshold learned_f_scale sigmas on the
+    # distance: beyond sigma_learned * learned_f_scale m its pull is constant, so where the ranges
+    # determine the position (>= 3 anchors) they outweigh it, and a learner's wrong place off its
+    # training map pulls GO by centimetres; where 1-2 anchors are heard it supplies what the
+    # ranges leave open, instead of a held or drifting position
+    sigma_learned: float | None = None
+    learned_f_scale: float = 1.0
 
 
 def robust_weights(r: np.ndarray, loss: str, c: float) -> np.ndarray:
@@ -80,13 +89,22 @@ def _range_residuals(P, ranges, anchors, scale, offset, cfg: GOConfig):
     return ((scale * dist + offset - ranges)[heard]) / cfg.sigma_range
 
 
-def _residuals(x, t, ranges, anchors, scale, offset, cfg: GOConfig, n_tags: int, sqrt_w, z_ground=None):
+def _learned_residuals(P, learned, cfg: GOConfig):
+    """(T, tags, 3) whitened offsets from the learned positions; zero where there are none (NaN)."""
+    known = np.isfinite(learned).all(axis=-1, keepdims=True)
+    return np.where(known, (P - np.where(known, learned, 0.0)) / cfg.sigma_learned, 0.0)
+
+
+def _residuals(x, t, ranges, anchors, scale, offset, cfg: GOConfig, n_tags: int, sqrt_w, z_ground=None,
+               learned=None, sqrt_w_learned=None):
     T = len(t)
     P = x.reshape(T, n_tags, 3)
     res = [_range_residuals(P, ranges, anchors, scale, offset, cfg) * sqrt_w]
     if z_ground is not None:  # no factor (a zero residual) where the map has no ground height
         on_map = np.isfinite(z_ground)
         res.append(np.where(on_map, (P[..., 2] - np.where(on_map, z_ground, 0.0)) / cfg.sigma_height, 0.0).ravel())
+    if learned is not None:
+        res.append((_learned_residuals(P, learned, cfg) * sqrt_w_learned[..., None]).ravel())
     if cfg.sigma_speed is not None and T >= 2:
         res.append(((P[1:] - P[:-1]) / np.diff(t)[:, None, None] / cfg.sigma_speed).ravel())
     if n_tags == 2 and cfg.lever is not None:
@@ -127,6 +145,10 @@ def _sparsity(T, ranges, n_tags, cfg: GOConfig):
                 rows.append(r)
                 cols.append((t * n_tags + k) * 3 + 2)
                 r += 1
+    if cfg.sigma_learned is not None:  # one row per (step, tag, axis)
+        cols += list(range(T * n_tags * 3))
+        rows += list(range(r, r + T * n_tags * 3))
+        r += T * n_tags * 3
     if cfg.sigma_speed is not None and T >= 2:  # first differences (speed)
         r = _stencil_rows(rows, cols, r, T, n_tags, width=2)
     if n_tags == 2 and cfg.lever is not None:
@@ -139,10 +161,12 @@ def _sparsity(T, ranges, n_tags, cfg: GOConfig):
     return sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(r, T * n_tags * 3))
 
 
-def solve_window(t, ranges, anchors, x0, scale, offset, cfg: GOConfig, ground=None):
+def solve_window(t, ranges, anchors, x0, scale, offset, cfg: GOConfig, ground=None, learned=None):
     T, n_tags = ranges.shape[:2]
     if cfg.sigma_height is not None and ground is None:
         raise ValueError("go.sigma_height needs a ground height map (training positions)")
+    if (cfg.sigma_learned is None) != (learned is None):
+        raise ValueError("go.sigma_learned and the learned positions go together")
     sparsity = _sparsity(T, ranges, n_tags, cfg)
     x = x0.ravel().astype(float)
     rounds = 1 if cfg.loss == "linear" and cfg.sigma_height is None else cfg.irls_iters
@@ -156,8 +180,13 @@ def solve_window(t, ranges, anchors, x0, scale, offset, cfg: GOConfig, ground=No
         sqrt_w = np.sqrt(w)
         # the ground height under the current estimate, held fixed within a round
         z_ground = None if cfg.sigma_height is None else ground(P[..., :2].reshape(-1, 2)).reshape(T, n_tags)
+        sqrt_w_learned = None
+        if learned is not None:  # Huber on each tag's whitened distance, held fixed within a round
+            d = np.linalg.norm(_learned_residuals(P, learned, cfg), axis=-1)
+            sqrt_w_learned = np.sqrt(robust_weights(d, "huber", cfg.learned_f_scale))
         x = least_squares(
-            _residuals, x, args=(t, ranges, anchors, scale, offset, cfg, n_tags, sqrt_w, z_ground),
+            _residuals, x,
+            args=(t, ranges, anchors, scale, offset, cfg, n_tags, sqrt_w, z_ground, learned, sqrt_w_learned),
             jac_sparsity=sparsity, method="trf", tr_solver="lsmr", max_nfev=cfg.max_nfev, x_scale="jac",
         ).x
     return x.reshape(T, n_tags, 3)
@@ -170,7 +199,7 @@ def _gated_cost(X, ranges, anchors, scale, offset, cfg: GOConfig) -> float:
     return float(np.minimum(r**2, cfg.outlier_gate**2).sum())
 
 
-def _map_start(X, t, ranges, anchors, init, alternatives, scale, offset, cfg: GOConfig, ground):
+def _map_start(X, t, ranges, anchors, init, alternatives, scale, offset, cfg: GOConfig, ground, learned=None):
     """X, or the on-map solution from an alternative start that explains the ranges at least as
     well when X lies off the map (see ``GOConfig.map_start``); init, alternatives: this window's
     first start and further starts, (T, tags, 3) each."""
@@ -181,7 +210,7 @@ def _map_start(X, t, ranges, anchors, init, alternatives, scale, offset, cfg: GO
     for start in alternatives:
         if np.array_equal(start, init):
             continue  # mostly: without an anchor this window does not hear; adds nothing
-        Y = solve_window(t, ranges, anchors, start, scale, offset, cfg, ground)
+        Y = solve_window(t, ranges, anchors, start, scale, offset, cfg, ground, learned)
         if off(Y) <= cfg.map_near:
             cost = _gated_cost(Y, ranges, anchors, scale, offset, cfg)
             if cost <= best_cost:
@@ -190,12 +219,13 @@ def _map_start(X, t, ranges, anchors, init, alternatives, scale, offset, cfg: GO
 
 
 def graph_optimize(t, ranges, anchors, init, scale=None, offset=None, cfg: GOConfig | None = None,
-                   progress=None, ground=None, alternatives=None) -> np.ndarray:
+                   progress=None, ground=None, alternatives=None, learned=None) -> np.ndarray:
     """Tag positions (T, tags, 3) from ranges (T, tags, A); init (T, tags, 3), e.g. from
     multilateration. Windows are solved in order, each starting from the previous one's overlap.
     ``ground``: the training positions (:class:`GroundMap`), for ``cfg.sigma_height`` and
     ``cfg.map_start``; ``alternatives``: further starts (list of (T, tags, 3)) for
-    ``cfg.map_start``."""
+    ``cfg.map_start``; ``learned``: a learned model's tag positions (T, tags, 3) in the anchors'
+    frame, NaN at steps it has none, for ``cfg.sigma_learned``."""
     cfg = cfg or GOConfig()
     T = len(t)
     A = anchors.shape[0]
@@ -203,15 +233,18 @@ def graph_optimize(t, ranges, anchors, init, scale=None, offset=None, cfg: GOCon
     offset = np.zeros(A) if offset is None else np.asarray(offset, float)
     if cfg.map_start is not None and (cfg.outlier_gate is None or ground is None):
         raise ValueError("go.map_start needs go.outlier_gate and the training positions (ground map)")
+    if learned is not None and learned.shape != init.shape:
+        raise ValueError(f"learned positions {learned.shape} do not match the steps and tags {init.shape}")
     out = init.astype(float).copy()
     step = max(cfg.window - cfg.overlap, 1)
     starts = list(range(0, max(T - cfg.overlap, 1), step))
     for i, s in enumerate(starts):
         e = min(s + cfg.window, T)
-        X = solve_window(t[s:e], ranges[s:e], anchors, out[s:e], scale, offset, cfg, ground)
+        prior = None if learned is None else learned[s:e]
+        X = solve_window(t[s:e], ranges[s:e], anchors, out[s:e], scale, offset, cfg, ground, prior)
         if cfg.map_start is not None and alternatives:
             X = _map_start(X, t[s:e], ranges[s:e], anchors, init[s:e], [a[s:e] for a in alternatives],
-                           scale, offset, cfg, ground)
+                           scale, offset, cfg, ground, prior)
         out[s:e] = X
         if progress is not None:
             progress(i + 1, len(starts))

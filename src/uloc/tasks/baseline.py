@@ -2,13 +2,19 @@
 
     python -m uloc baseline method=go data=mcd [anchors=surveyed|calibrated]
     python -m uloc baseline method=multilateration data=mcd
+    python -m uloc baseline method=go data=mcd learned=<fit run>/predictions.csv
+
+With ``learned=``, GO is a hybrid: each tag's position at a step is
+also tied to the learned model's estimate for the window ending at that step (its causal
+output), so that where one or two anchors are heard the learner supplies what the ranges leave
+open, while where the ranges determine the position they outweigh it (``GOConfig``).
 """
 
 from __future__ import annotations
 
 import logging
 import time
-from dataclasses import fields
+from dataclasses import fields, replace
 
 import numpy as np
 from tqdm import tqdm
@@ -33,7 +39,7 @@ def _start(seq_t, ranges, anchors, scale, offset, go_cfg):
     return np.stack([p for p, _ in solved], axis=1)
 
 
-def _estimate(method, seq_t, ranges, anchors, scale, offset, go_cfg, desc, ground=None):
+def _estimate(method, seq_t, ranges, anchors, scale, offset, go_cfg, desc, ground=None, learned=None):
     """Tag positions (T, tags, 3) in the anchors' frame."""
     init = _start(seq_t, ranges, anchors, scale, offset, go_cfg if method == "go" else None)
     if method == "multilateration":
@@ -52,7 +58,8 @@ def _estimate(method, seq_t, ranges, anchors, scale, offset, go_cfg, desc, groun
         bar.update(1)
 
     try:
-        return graph_optimize(seq_t, ranges, anchors, init, scale, offset, go_cfg, progress, ground, alternatives)
+        return graph_optimize(seq_t, ranges, anchors, init, scale, offset, go_cfg, progress, ground, alternatives,
+                              learned)
     finally:
         bar.close()
 
@@ -70,6 +77,14 @@ def baseline(cfg):
     if method == "go" and go_cfg.map_start is not None and go_cfg.outlier_gate is None:
         raise ULocError("go.map_start needs go.outlier_gate (its gated cost compares the starts): set a gate "
                         "or go.map_start=null")
+    learned_path = cfg.get("learned")
+    if learned_path is None:  # go.sigma_learned has a default; the prior acts only with learned=
+        go_cfg = replace(go_cfg, sigma_learned=None)
+    elif method == "go" and go_cfg.sigma_learned is None:
+        raise ULocError("learned= needs go.sigma_learned=<m> (the learned prior's sigma), not null")
+    if method != "go" and learned_path is not None:
+        raise ULocError(f"learned= is a prior of method=go, not of method={method}")
+    learned_frame = None if learned_path is None else common.read_predictions(str(learned_path), "learned")
     dm = common.build_datamodule(cfg.data)
     if not hasattr(dm, "site"):
         raise ULocError(f"data={dm.name}: the baselines need a site file with anchors (MCD-layout data)")
@@ -117,20 +132,32 @@ def baseline(cfg):
     split = dm.splits["test"]
     seqs = {s.name: s for s in dm.load_sequences("test")}
     ends = split.starts + dm.seq_len - 1
+    learned_rows = None
+    if learned_frame is not None:  # the learner's estimate at each window's last row (NaN elsewhere)
+        common.check_test_windows(learned_frame, dm, "learned", learned_path)
+        if dm.pos_dim != 3:
+            raise ULocError(f"learned={learned_path}: the GO prior needs 3-D positions (data pos_dim {dm.pos_dim})")
+        learned_rows = np.full((len(split.t), dm.num_tags, 3), np.nan)
+        learned_rows[ends] = common.read_positions(learned_frame, dm, "pred").reshape(len(ends), dm.num_tags, 3)
+        if which == "surveyed":  # into the anchors' frame
+            learned_rows = dm.label_to_g(site)(learned_rows)
     pred = np.zeros((len(split.t), dm.num_tags * 3))
     t0 = time.perf_counter()
     for i, name in enumerate(split.names):
         seq = seqs[name]
-        est = _estimate(method, seq.t, seq.ranges[:, list(dm.tag_index)], anchors, scale, offset, go_cfg, name,
-                        ground)
         rows = split.row_seq == i
+        est = _estimate(method, seq.t, seq.ranges[:, list(dm.tag_index)], anchors, scale, offset, go_cfg, name,
+                        ground, None if learned_rows is None else learned_rows[rows])
         pred[rows] = to_label(est).reshape(len(seq), -1)
     elapsed = time.perf_counter() - t0
     print(f"[uloc] {method} ({which} anchors): {elapsed:.1f} s for {len(split.t):,} steps", flush=True)
 
     predictions = {"seq": split.seq_ids, "end": ends, "pred": pred[ends], "target": split.y[ends]}
-    tags = common.run_tags(cfg, dm, method)
+    name = method
+    if learned_frame is not None:  # a hybrid: tagged apart from plain GO, e.g. go+mamba
+        name = f"{method}+{common.run_name(str(learned_path), cfg.get('learned_name'), 'model.name')}"
+    tags = common.run_tags(cfg, dm, name)
     tags["anchors"] = which
     extra["baseline/seconds"] = elapsed
-    metrics = common.finish_estimates(cfg, dm, predictions, method, tags, extra)
+    metrics = common.finish_estimates(cfg, dm, predictions, name, tags, extra)
     return metrics, {"datamodule": dm, "predictions": predictions}

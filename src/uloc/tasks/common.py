@@ -329,6 +329,41 @@ def position_columns(dm: UWBDataModule, prefix: str, values: np.ndarray) -> dict
             for k, tag in enumerate(dm.tag_index) for j, ax in enumerate("xyz"[: dm.pos_dim])}
 
 
+def read_positions(frame: pd.DataFrame, dm: UWBDataModule, prefix: str) -> np.ndarray:
+    """The inverse of :func:`position_columns`: (N, num_tags * pos_dim) from a predictions file."""
+    cols = list(position_columns(dm, prefix, np.zeros((0, dm.num_tags * dm.pos_dim))))
+    missing = [c for c in cols if c not in frame.columns]
+    if missing:
+        raise ULocError(f"predictions file lacks {', '.join(missing)} (another data.tags?)")
+    return frame[cols].to_numpy(np.float64)
+
+
+def run_name(path: str, given: str | None, key: str) -> str:
+    """The name to tag with: ``given``, else the model name / baseline method from the run's
+    Hydra config next to the file, else the file's folder name."""
+    if given:
+        return str(given)
+    config = Path(path).parent / ".hydra" / "config.yaml"
+    if config.is_file():
+        value = OmegaConf.select(OmegaConf.load(config), key)
+        if value:
+            return str(value)
+    return Path(path).parent.name
+
+
+def check_test_windows(frame: pd.DataFrame, dm: UWBDataModule, what: str, path) -> np.ndarray:
+    """The test windows' last rows (N,) in the split's arrays, after checking that ``frame`` (a
+    predictions.csv, option ``what``) has one row per test window of ``dm``, in order."""
+    split = dm.splits["test"]
+    ends = split.starts + dm.seq_len - 1
+    names = np.asarray(split.names, dtype=object)[split.seq_ids]
+    if len(frame) != len(ends) or not (frame.sequence.values == names).all() \
+            or not np.allclose(frame.t.values, split.t[ends], atol=5e-4):
+        raise ULocError(f"{what}={path}: its windows differ from data={dm.name}'s test windows "
+                        "(the run used another data config)")
+    return ends
+
+
 #: table columns: (heading, metric key prefix)
 COLUMNS = [("RMSE", "rmse"), ("RMSE_G", "rmse_G"), ("RMSE_G_xy", "rmse_G_xy"),
            ("uncov.", "frac_uncovered"), ("covered", "rmse_covered"), ("uncovered", "rmse_uncovered")]

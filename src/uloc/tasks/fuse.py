@@ -22,37 +22,12 @@ with the same metrics, files and MLflow logging as ``fit``, so ``report`` puts i
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pandas as pd
 
 from uloc.errors import ULocError
 from uloc.evaluation.scoring import distance_to_training
 from uloc.tasks import common
-
-
-def _run_name(path: str, given: str | None, key: str) -> str:
-    """The name to tag with: ``given``, else the model name / baseline method from the run's
-    Hydra config next to the file, else the file's folder name."""
-    if given:
-        return str(given)
-    config = Path(path).parent / ".hydra" / "config.yaml"
-    if config.is_file():
-        from omegaconf import OmegaConf
-
-        value = OmegaConf.select(OmegaConf.load(config), key)
-        if value:
-            return str(value)
-    return Path(path).parent.name
-
-
-def _positions(frame: pd.DataFrame, dm, prefix: str) -> np.ndarray:
-    cols = [f"{prefix}_pt{tag}{ax}" for tag in dm.tag_index for ax in "xyz"[: dm.pos_dim]]
-    missing = [c for c in cols if c not in frame.columns]
-    if missing:
-        raise ULocError(f"predictions file lacks {', '.join(missing)} (another data.tags?)")
-    return frame[cols].to_numpy(np.float64)
 
 
 def well_posed(dm, heard_anchors: int) -> np.ndarray:
@@ -72,11 +47,11 @@ def fuse_predictions(learned: pd.DataFrame, geometry: pd.DataFrame, dm, train_mi
     ``posed``: :func:`well_posed` per window."""
     if len(learned) != len(geometry) or not (learned[["sequence", "t"]].values == geometry[["sequence", "t"]].values).all():
         raise ULocError("learned and geometry predictions cover different test windows (same data config?)")
-    lp, gp = _positions(learned, dm, "pred"), _positions(geometry, dm, "pred")
+    lp, gp = common.read_positions(learned, dm, "pred"), common.read_positions(geometry, dm, "pred")
     off_map = distance_to_training(train_mid, dm.midpoints(gp)) > radius
     use_geo = off_map if posed is None else off_map & (posed >= min_heard_frac)
     if sigma_max is not None and any(c.startswith("std_pt") for c in learned.columns):
-        std = _positions(learned, dm, "std")
+        std = common.read_positions(learned, dm, "std")
         var_mid = (std.reshape(len(std), dm.num_tags, dm.pos_dim) ** 2).sum(1) / dm.num_tags**2
         use_geo = use_geo | (np.sqrt(var_mid.mean(1)) > sigma_max)
     return np.where(use_geo[:, None], gp, lp), use_geo
@@ -90,12 +65,7 @@ def fuse(cfg):
     dm.set_scaler({"x_min": np.zeros(1), "x_span": np.ones(1), "y_min": np.zeros(1), "y_span": np.ones(1)})
     dm.setup("test")
     split = dm.splits["test"]
-    ends = split.starts + dm.seq_len - 1
-    names = np.asarray(split.names, dtype=object)[split.seq_ids]
-    if len(learned) != len(ends) or not (learned.sequence.values == names).all() \
-            or not np.allclose(learned.t.values, split.t[ends], atol=5e-4):
-        raise ULocError(f"learned={cfg.learned}: its windows differ from data={dm.name}'s test windows "
-                        "(the run used another data config)")
+    ends = common.check_test_windows(learned, dm, "learned", cfg.learned)
     train_mid = dm.train_positions()
     if train_mid is None:
         raise ULocError("fuse needs the training sequences (their positions define the map)")
@@ -109,8 +79,8 @@ def fuse(cfg):
     extra = {"fuse/frac_geometry": float(use_geo.mean())}
     for i, name in enumerate(split.names):
         extra[f"fuse/frac_geometry/{name}"] = float(use_geo[split.seq_ids == i].mean())
-    name = (f"{_run_name(str(cfg.learned), cfg.learned_name, 'model.name')}+"
-            f"{_run_name(str(cfg.geometry), cfg.geometry_name, 'method')}")
+    name = (f"{common.run_name(str(cfg.learned), cfg.learned_name, 'model.name')}+"
+            f"{common.run_name(str(cfg.geometry), cfg.geometry_name, 'method')}")
     print(f"[uloc] fused: geometry taken for {100 * extra['fuse/frac_geometry']:.1f} % of the windows "
           f"(off the training map by > {radius:g} m with >= {cfg.heard_anchors} anchors heard in >= "
           f"{100 * float(cfg.min_heard_frac):g} % of the rows" + (f", or learner σ > {sigma_max:g} m" if sigma_max else "")
