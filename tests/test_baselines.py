@@ -96,6 +96,13 @@ def test_learned_prior_fills_a_few_anchor_stretch_and_yields_to_the_ranges():
     pulled = graph_optimize(t, ranges, anchors, init, cfg=cfg, learned=wrong)
     alone = graph_optimize(t, ranges, anchors, init)
     assert rmse_mid(pulled[rest], pos[rest]) < rmse_mid(alone[rest], pos[rest]) + 0.1
+    # the prior only where no tag hears more than two anchors: the stretch as well, the rest untouched
+    few_only = GOConfig(sigma_learned=1.0, learned_max_anchors=2)
+    hybrid2 = graph_optimize(t, few, anchors, init, cfg=few_only, learned=learned)
+    assert rmse_mid(hybrid2[stretch], pos[stretch]) < 0.25 * e_plain
+    ok = ((ranges > 0).sum(-1) >= 3).any(1)  # the steps at which some tag hears three or more: no factor
+    np.testing.assert_allclose(graph_optimize(t[ok], ranges[ok], anchors, init[ok], cfg=few_only, learned=wrong[ok]),
+                               graph_optimize(t[ok], ranges[ok], anchors, init[ok]), atol=0.01)
     # no learned positions at all: the plain solution (to the solver's tolerance in the one-anchor
     # stretch, where the problem is flat; the prior moves it metres)
     none = graph_optimize(t, few, anchors, init, cfg=cfg, learned=np.full_like(pos, np.nan))

@@ -69,6 +69,11 @@ class GOConfig:
     # ranges leave open, instead of a held or drifting position
     sigma_learned: float | None = None
     learned_f_scale: float = 1.0
+    # ... only at the steps at which no tag hears more than this many anchors (None: at every
+    # step). On MCD, off the training map with about three anchors heard, a prior at every step,
+    # or at the steps where one tag hears two, drew GO onto the learner's wrong place there
+    # (docs/experiments.md, Idea 4)
+    learned_max_anchors: int | None = None
 
 
 def robust_weights(r: np.ndarray, loss: str, c: float) -> np.ndarray:
@@ -184,6 +189,9 @@ def solve_window(t, ranges, anchors, x0, scale, offset, cfg: GOConfig, ground=No
         if learned is not None:  # Huber on each tag's whitened distance, held fixed within a round
             d = np.linalg.norm(_learned_residuals(P, learned, cfg), axis=-1)
             sqrt_w_learned = np.sqrt(robust_weights(d, "huber", cfg.learned_f_scale))
+            if cfg.learned_max_anchors is not None:  # the steps at which no tag hears more
+                few = (ranges > 0).sum(axis=-1).max(axis=1) <= cfg.learned_max_anchors
+                sqrt_w_learned = sqrt_w_learned * few[:, None]
         x = least_squares(
             _residuals, x,
             args=(t, ranges, anchors, scale, offset, cfg, n_tags, sqrt_w, z_ground, learned, sqrt_w_learned),

@@ -39,10 +39,11 @@ go:
                       # that explains the ranges at least as well (gated cost) replaces it (null: off).
                       # 2x the coverage radius, not tuned (docs/experiments.md)
   map_near: 10.0      # m: "on the map" for map_start (the project's coverage radius)
-  sigma_learned: 0.25 # m: with learned=..., tie each tag's position to that run's estimate at each step
+  sigma_learned: 0.1  # m: with learned=..., tie each tag's position to that run's estimate at each step
   learned_f_scale: 1.0  # Huber threshold of that prior, in sigmas; beyond sigma_learned * learned_f_scale m
-                      # its pull is constant (learned_f_scale / sigma_learned): 0.25 and 1.0 chosen on a spatial
-                      # hold-out of the training data (docs/experiments.md, Idea 4)
+                      # its pull is constant
+  learned_max_anchors: 2  # that prior only at the steps at which no tag hears more anchors (null: at every step);
+                      # 0.1, 1.0 and 2 chosen on a spatial hold-out of the training data (docs/experiments.md, Idea 4)
 # a fit run's predictions.csv on the same data config: GO with a learned prior (a hybrid; null: plain GO).
 # The run is tagged model=go+<learned model> (learned_name: another name); seed= tags it with the
 # learned run's seed, so that aggregate/report average the hybrid over seeds

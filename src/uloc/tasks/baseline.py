@@ -4,10 +4,11 @@
     python -m uloc baseline method=multilateration data=mcd
     python -m uloc baseline method=go data=mcd learned=<fit run>/predictions.csv
 
-With ``learned=``, GO is a hybrid: each tag's position at a step is
-also tied to the learned model's estimate for the window ending at that step (its causal
-output), so that where one or two anchors are heard the learner supplies what the ranges leave
-open, while where the ranges determine the position they outweigh it (``GOConfig``).
+With ``learned=``, GO is a hybrid: at the steps at which no tag hears more than
+``go.learned_max_anchors`` anchors, each tag's position is also tied to the learned model's
+estimate for the window ending at that step (its causal output), so that through an outage the
+learner supplies what the ranges leave open; where the ranges fix the position GO stays pure
+geometry (``GOConfig``).
 """
 
 from __future__ import annotations
