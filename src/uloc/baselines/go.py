@@ -63,10 +63,10 @@ class GOConfig:
     # learned prior (None: off): each tag's position tied to a learned model's estimate at that
     # step (``graph_optimize(..., learned=...)``; the CLI reads a fit run's predictions.csv),
     # whitened by sigma_learned m, with a Huber loss of threshold learned_f_scale sigmas on the
-    # distance: beyond sigma_learned * learned_f_scale m its pull is constant, so where the ranges
-    # determine the position (>= 3 anchors) they outweigh it, and a learner's wrong place off its
-    # training map pulls GO by centimetres; where 1-2 anchors are heard it supplies what the
-    # ranges leave open, instead of a held or drifting position
+    # distance: beyond sigma_learned * learned_f_scale m its pull is constant, so where many
+    # consistent ranges are heard they outweigh it (simulated: a learner 40 m off moves GO by
+    # centimetres); where 1-2 anchors are heard it supplies what the ranges leave open, instead
+    # of a held or drifting position
     sigma_learned: float | None = None
     learned_f_scale: float = 1.0
     # ... only at the steps at which no tag hears more than this many anchors (None: at every
