@@ -1,6 +1,8 @@
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -47,6 +49,14 @@ TINY_SIM = [
     "trainer.accelerator=cpu",
     "model.compile=false",  # compiling costs a minute; the compiled path has its own tests
 ]
+
+
+def run_cli(args, cwd, env_extra=None, timeout=300):
+    """``python -m uloc <args>`` in a subprocess (ULOC_DEBUG unset: the one-line errors)."""
+    env = {**os.environ, **(env_extra or {})}
+    env.pop("ULOC_DEBUG", None)
+    return subprocess.run([sys.executable, "-m", "uloc", *args], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=timeout)
 
 
 def compose_cfg(tmp_path: Path, overrides: list[str], config_name: str = "fit"):

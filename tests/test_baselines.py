@@ -9,7 +9,7 @@ import mlflow
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import compose_cfg
+from conftest import compose_cfg, run_cli
 
 from uloc.baselines.calibration import calibrate_anchors
 from uloc.baselines.geometry import multilaterate
@@ -229,19 +229,10 @@ def test_baseline_cli_writes_metrics_and_mlflow(tmp_path):
     assert run.data.metrics["test/rmse"] == pytest.approx(out["test/rmse"])
 
 
-def _uloc_cli(cwd):
-    import subprocess
-    import sys
-
-    env = {k: v for k, v in os.environ.items() if k != "ULOC_DEBUG"}
-
-    def uloc(*args):
-        res = subprocess.run([sys.executable, "-m", "uloc", *args], cwd=cwd, env=env, capture_output=True,
-                             text=True, timeout=600)
-        assert res.returncode == 0, res.stderr[-3000:]
-        return res
-
-    return uloc
+def _uloc_ok(cwd, *args):
+    res = run_cli(list(args), cwd, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    return res
 
 
 @pytest.fixture(scope="module")
@@ -250,7 +241,7 @@ def gru_fit(tmp_path_factory):
     from conftest import TINY_SIM
 
     root = tmp_path_factory.mktemp("gru_fit")
-    _uloc_cli(root)("fit", "model=gru", *TINY_SIM, "hydra.run.dir=fit")
+    _uloc_ok(root, "fit", "model=gru", *TINY_SIM, "hydra.run.dir=fit")
     return root / "fit"
 
 
@@ -262,7 +253,7 @@ def test_fuse_takes_geometry_off_the_training_map(tmp_path, gru_fit):
     from conftest import TINY_SIM
 
     data = [a for a in TINY_SIM if a.startswith("data")] + [f"data.root={gru_fit / 'sim_data'}"]
-    _uloc_cli(tmp_path)("baseline", "method=multilateration", *data, "hydra.run.dir=geo")
+    _uloc_ok(tmp_path, "baseline", "method=multilateration", *data, "hydra.run.dir=geo")
     learned = json.loads((gru_fit / "metrics.json").read_text())
     geo = json.loads((tmp_path / "geo" / "metrics.json").read_text())
     out = {}

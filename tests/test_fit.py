@@ -4,14 +4,12 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import mlflow
 import pytest
 import torch
-from conftest import TINY_SIM, compose_cfg
+from conftest import TINY_SIM, compose_cfg, run_cli
 
 from uloc.cli import group_options
 from uloc.tasks import fit
@@ -72,13 +70,6 @@ def test_checkpoint_is_plain_data(tmp_path):
     ckpt = torch.load(objects["best_checkpoint"], weights_only=True)  # no pickled objects
     assert ckpt["hyper_parameters"]["net"]["_target_"] == "uloc.models.rnn.RNNLocalizer"
     assert "y_span" in "".join(ckpt["state_dict"])
-
-
-def run_cli(args, cwd, env_extra=None):
-    env = {**os.environ, **(env_extra or {})}
-    env.pop("ULOC_DEBUG", None)
-    return subprocess.run([sys.executable, "-m", "uloc", *args], cwd=cwd, env=env,
-                          capture_output=True, text=True, timeout=300)
 
 
 def test_cli_fit_sim(tmp_path):
