@@ -176,6 +176,9 @@ def solve_window(t, ranges, anchors, x0, scale, offset, cfg: GOConfig, ground=No
     x = x0.ravel().astype(float)
     rounds = 1 if cfg.loss == "linear" and cfg.sigma_height is None else cfg.irls_iters
     gate_rounds = 0 if cfg.outlier_gate is None else cfg.gate_iters
+    learned_on = None  # (T, 1): the steps that get the learned prior (the ranges heard are fixed)
+    if learned is not None and cfg.learned_max_anchors is not None:
+        learned_on = ((ranges > 0).sum(axis=-1).max(axis=1) <= cfg.learned_max_anchors)[:, None]
     for i in range(rounds + gate_rounds):
         P = x.reshape(T, n_tags, 3)
         r = _range_residuals(P, ranges, anchors, scale, offset, cfg)
@@ -189,9 +192,8 @@ def solve_window(t, ranges, anchors, x0, scale, offset, cfg: GOConfig, ground=No
         if learned is not None:  # Huber on each tag's whitened distance, held fixed within a round
             d = np.linalg.norm(_learned_residuals(P, learned, cfg), axis=-1)
             sqrt_w_learned = np.sqrt(robust_weights(d, "huber", cfg.learned_f_scale))
-            if cfg.learned_max_anchors is not None:  # the steps at which no tag hears more
-                few = (ranges > 0).sum(axis=-1).max(axis=1) <= cfg.learned_max_anchors
-                sqrt_w_learned = sqrt_w_learned * few[:, None]
+            if learned_on is not None:
+                sqrt_w_learned = sqrt_w_learned * learned_on
         x = least_squares(
             _residuals, x,
             args=(t, ranges, anchors, scale, offset, cfg, n_tags, sqrt_w, z_ground, learned, sqrt_w_learned),
