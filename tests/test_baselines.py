@@ -14,6 +14,7 @@ from conftest import compose_cfg, run_cli
 from uloc.baselines.calibration import calibrate_anchors
 from uloc.baselines.geometry import multilaterate
 from uloc.baselines.go import GOConfig, GroundMap, graph_optimize
+from uloc.baselines.ranging import fit_range_model
 from uloc.data.sim import SimConfig, sim_anchors, sim_sequence
 
 
@@ -188,6 +189,47 @@ def test_map_start_picks_the_solution_on_the_prior_map():
         graph_optimize(t, ranges, anchors, start, cfg=GOConfig(map_start=20.0), ground=ground)
 
 
+def _sim_with_power(cfg, anchors, rows, rng):
+    """t, tag positions (T, 2, 3), ranges (T, 2, A) and power (T, 2, A, 2) of one simulated sequence."""
+    truth, _ = sim_sequence(cfg, anchors, rows, rng)
+    uwb = truth[:, 7:].reshape(-1, 2, cfg.n_anchors, 3)  # range, fps, rss
+    return truth[:, 0], truth[:, 1:7].reshape(-1, 2, 3), uwb[..., 0], uwb[..., 1:]
+
+
+def test_range_model_learns_the_nlos_bias_from_power_and_go_uses_it():
+    """Simulated NLOS ranges read 8 dB less first-path power and an exponential bias (mean
+    1.5 m, median 1.04 m) long: the model finds that bias and a wider spread in the high
+    rss - fps bin, and GO with the corrected ranges and their sigmas is far closer to the truth
+    where enough anchors are heard (median error)."""
+    cfg = SimConfig(nlos_prob=0.3)
+    rng = np.random.default_rng(0)
+    anchors = sim_anchors(cfg, rng)
+    _, pos, ranges, power = _sim_with_power(cfg, anchors, 3000, rng)
+    model = fit_range_model(pos, ranges, power, anchors, fps_edges=[-150.0], gap_edges=[6.0])
+    assert model.count[0].sum() == 0 and model.count[1].sum() == (ranges > 0).sum()
+    los, nlos = model.bias[1]
+    assert abs(los) < 0.05 and 0.8 < nlos < 1.3, model.table()
+    assert model.spread[1, 1] > 3 * model.spread[1, 0]
+    # sigmas relative to the typical (most populated, here line-of-sight) bin
+    assert model.relative_sigma(np.array([[-80.0, -78.0], [-90.0, -78.0]])) == pytest.approx(
+        [1.0, model.spread[1, 1] / model.spread[1, 0]])
+    assert model.bias[0, 0] == model.global_bias  # an empty bin (and row) takes the global values
+    t, pos, ranges, power = _sim_with_power(cfg, anchors, 800, rng)
+    heard = ranges > 0
+    corrected = np.where(heard, np.maximum(ranges - model.bias_of(power), 1e-3), 0.0)
+    rel = np.where(heard, model.relative_sigma(power), 1.0)
+    err = {}
+    for name, r, rs in (("plain", ranges, None), ("model", corrected, rel)):
+        init = np.stack([multilaterate(r[:, k], anchors)[0] for k in range(2)], 1)
+        est = graph_optimize(t, r, anchors, init, rel_sigma=rs)
+        err[name] = float(np.median(np.linalg.norm(est.mean(1) - pos.mean(1), axis=1)))
+    assert err["model"] < 0.4 * err["plain"], err
+    with pytest.raises(ValueError, match="rel_sigma"):
+        graph_optimize(t, corrected, anchors, init, rel_sigma=rel[:, :1])
+    with pytest.raises(ValueError, match="increase"):
+        fit_range_model(pos, ranges, power, anchors, gap_edges=[6.0, 4.0])
+
+
 def test_multilateration_few_anchor_rule():
     anchors = np.array([[0.0, 0, 5], [50, 0, 5], [0, 50, 5], [50, 50, 8]])
     p = np.array([20.0, 10.0, 0.5])
@@ -227,6 +269,26 @@ def test_baseline_cli_writes_metrics_and_mlflow(tmp_path):
     run = mlflow.search_runs(experiment_names=["uloc"], output_format="list")[0]
     assert run.data.tags["model"] == "go" and run.data.tags["task"] == "baseline" and run.info.status == "FINISHED"
     assert run.data.metrics["test/rmse"] == pytest.approx(out["test/rmse"])
+
+
+@pytest.mark.slow
+def test_baseline_with_the_power_range_model_is_tagged_and_checked(tmp_path, capsys):
+    """ranging.model=power: GO on simulated data (its fps/rss flag the NLOS ranges) fits and
+    prints the model, uses it (another result than plain GO) and is tagged go_power; an unknown
+    model is a one-line error. (The model's effect on GO: the test above.)"""
+    from uloc.errors import ULocError
+    from uloc.tasks.baseline import baseline
+
+    data = ["data=sim", "data.n_train=2", "data.train_rows=400", "data.test_rows=300", "method=go"]
+    metrics, _ = baseline(compose_cfg(tmp_path / "power", [*data, "ranging.model=power"], "baseline"))
+    plain, _ = baseline(compose_cfg(tmp_path / "plain", data, "baseline"))
+    assert "range model from" in capsys.readouterr().out
+    assert np.isfinite(metrics["test/rmse_G"]) and metrics["test/rmse_G"] != plain["test/rmse_G"]
+    client = mlflow.MlflowClient(os.environ["MLFLOW_TRACKING_URI"])
+    runs = client.search_runs([e.experiment_id for e in client.search_experiments()], "tags.task = 'baseline'")
+    assert {(r.data.tags["model"], r.data.tags["ranging"]) for r in runs} == {("go_power", "power"), ("go", "None")}
+    with pytest.raises(ULocError, match="ranging.model=nlos: choose from null, power"):
+        baseline(compose_cfg(tmp_path / "bad", [*data, "ranging.model=nlos"], "baseline"))
 
 
 def _uloc_ok(cwd, *args):
@@ -291,9 +353,12 @@ def test_baseline_go_with_a_learned_prior_is_tagged_and_checked(tmp_path, gru_fi
     metrics, _ = baseline(cfg)
     plain, _ = baseline(compose_cfg(tmp_path / "plain", ["method=go", *data], "baseline"))
     assert np.isfinite(metrics["test/rmse"]) and metrics["test/rmse"] != plain["test/rmse"]
+    baseline(compose_cfg(tmp_path / "power", ["method=go", *data, f"learned={learned}", "seed=3",
+                                              "ranging.model=power"], "baseline"))
     client = mlflow.MlflowClient(os.environ["MLFLOW_TRACKING_URI"])
     runs = client.search_runs([e.experiment_id for e in client.search_experiments()], "tags.task = 'baseline'")
-    assert {(r.data.tags["model"], r.data.tags["seed"]) for r in runs} == {("go+gru", "3"), ("go", "0")}
+    assert {(r.data.tags["model"], r.data.tags["seed"]) for r in runs} == {("go+gru", "3"), ("go", "0"),
+                                                                          ("go_power+gru", "3")}
     short = tmp_path / "short.csv"
     pd.read_csv(learned).iloc[:-5].to_csv(short, index=False)
     bad = {"its windows differ": [f"learned={short}"],

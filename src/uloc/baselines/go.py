@@ -88,10 +88,18 @@ def robust_weights(r: np.ndarray, loss: str, c: float) -> np.ndarray:
     raise ValueError(f"loss must be huber|cauchy|linear, got {loss!r}")
 
 
-def _range_residuals(P, ranges, anchors, scale, offset, cfg: GOConfig):
+def _range_sigma(ranges, cfg: GOConfig, rel_sigma=None):
+    """Each heard range's sigma (m), in the order of ``_range_residuals``: ``cfg.sigma_range``,
+    times ``rel_sigma`` (T, tags, A) where a range model gives one."""
+    if rel_sigma is None:
+        return cfg.sigma_range
+    return cfg.sigma_range * rel_sigma[ranges > 0]
+
+
+def _range_residuals(P, ranges, anchors, scale, offset, cfg: GOConfig, rel_sigma=None):
     heard = ranges > 0  # (T, tags, A)
     dist = np.linalg.norm(P[:, :, None, :] - anchors[None, None], axis=-1)  # (T, tags, A)
-    return ((scale * dist + offset - ranges)[heard]) / cfg.sigma_range
+    return ((scale * dist + offset - ranges)[heard]) / _range_sigma(ranges, cfg, rel_sigma)
 
 
 def _learned_residuals(P, learned, cfg: GOConfig):
@@ -101,10 +109,10 @@ def _learned_residuals(P, learned, cfg: GOConfig):
 
 
 def _residuals(x, t, ranges, anchors, scale, offset, cfg: GOConfig, n_tags: int, sqrt_w, z_ground=None,
-               learned=None, sqrt_w_learned=None):
+               learned=None, sqrt_w_learned=None, rel_sigma=None):
     T = len(t)
     P = x.reshape(T, n_tags, 3)
-    res = [_range_residuals(P, ranges, anchors, scale, offset, cfg) * sqrt_w]
+    res = [_range_residuals(P, ranges, anchors, scale, offset, cfg, rel_sigma) * sqrt_w]
     if z_ground is not None:  # no factor (a zero residual) where the map has no ground height
         on_map = np.isfinite(z_ground)
         res.append(np.where(on_map, (P[..., 2] - np.where(on_map, z_ground, 0.0)) / cfg.sigma_height, 0.0).ravel())
@@ -166,7 +174,8 @@ def _sparsity(T, ranges, n_tags, cfg: GOConfig):
     return sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(r, T * n_tags * 3))
 
 
-def solve_window(t, ranges, anchors, x0, scale, offset, cfg: GOConfig, ground=None, learned=None):
+def solve_window(t, ranges, anchors, x0, scale, offset, cfg: GOConfig, ground=None, learned=None,
+                 rel_sigma=None):
     T, n_tags = ranges.shape[:2]
     if cfg.sigma_height is not None and ground is None:
         raise ValueError("go.sigma_height needs a ground height map (training positions)")
@@ -181,10 +190,10 @@ def solve_window(t, ranges, anchors, x0, scale, offset, cfg: GOConfig, ground=No
         learned_on = ((ranges > 0).sum(axis=-1).max(axis=1) <= cfg.learned_max_anchors)[:, None]
     for i in range(rounds + gate_rounds):
         P = x.reshape(T, n_tags, 3)
-        r = _range_residuals(P, ranges, anchors, scale, offset, cfg)
+        r = _range_residuals(P, ranges, anchors, scale, offset, cfg, rel_sigma)
         w = robust_weights(r, cfg.loss, cfg.f_scale)
         if i >= rounds:  # the gate's rounds: residuals in metres
-            w = w * (np.abs(r) * cfg.sigma_range <= cfg.outlier_gate)
+            w = w * (np.abs(r) * _range_sigma(ranges, cfg, rel_sigma) <= cfg.outlier_gate)
         sqrt_w = np.sqrt(w)
         # the ground height under the current estimate, held fixed within a round
         z_ground = None if cfg.sigma_height is None else ground(P[..., :2].reshape(-1, 2)).reshape(T, n_tags)
@@ -196,7 +205,8 @@ def solve_window(t, ranges, anchors, x0, scale, offset, cfg: GOConfig, ground=No
                 sqrt_w_learned = sqrt_w_learned * learned_on
         x = least_squares(
             _residuals, x,
-            args=(t, ranges, anchors, scale, offset, cfg, n_tags, sqrt_w, z_ground, learned, sqrt_w_learned),
+            args=(t, ranges, anchors, scale, offset, cfg, n_tags, sqrt_w, z_ground, learned, sqrt_w_learned,
+                  rel_sigma),
             jac_sparsity=sparsity, method="trf", tr_solver="lsmr", max_nfev=cfg.max_nfev, x_scale="jac",
         ).x
     return x.reshape(T, n_tags, 3)
@@ -204,12 +214,14 @@ def solve_window(t, ranges, anchors, x0, scale, offset, cfg: GOConfig, ground=No
 
 def _gated_cost(X, ranges, anchors, scale, offset, cfg: GOConfig) -> float:
     """Sum over the heard ranges of min(residual, gate)^2 in m^2: a truncated loss, so a range
-    that a solution leaves out costs the same whatever its error."""
+    that a solution leaves out costs the same whatever its error (unweighted: every range's
+    residual in metres)."""
     r = _range_residuals(X, ranges, anchors, scale, offset, cfg) * cfg.sigma_range
     return float(np.minimum(r**2, cfg.outlier_gate**2).sum())
 
 
-def _map_start(X, t, ranges, anchors, init, alternatives, scale, offset, cfg: GOConfig, ground, learned=None):
+def _map_start(X, t, ranges, anchors, init, alternatives, scale, offset, cfg: GOConfig, ground, learned=None,
+               rel_sigma=None):
     """X, or the on-map solution from an alternative start that explains the ranges at least as
     well when X lies off the map (see ``GOConfig.map_start``); init, alternatives: this window's
     first start and further starts, (T, tags, 3) each."""
@@ -220,7 +232,7 @@ def _map_start(X, t, ranges, anchors, init, alternatives, scale, offset, cfg: GO
     for start in alternatives:
         if np.array_equal(start, init):
             continue  # mostly: without an anchor this window does not hear; adds nothing
-        Y = solve_window(t, ranges, anchors, start, scale, offset, cfg, ground, learned)
+        Y = solve_window(t, ranges, anchors, start, scale, offset, cfg, ground, learned, rel_sigma)
         if off(Y) <= cfg.map_near:
             cost = _gated_cost(Y, ranges, anchors, scale, offset, cfg)
             if cost <= best_cost:
@@ -229,13 +241,15 @@ def _map_start(X, t, ranges, anchors, init, alternatives, scale, offset, cfg: GO
 
 
 def graph_optimize(t, ranges, anchors, init, scale=None, offset=None, cfg: GOConfig | None = None,
-                   progress=None, ground=None, alternatives=None, learned=None) -> np.ndarray:
+                   progress=None, ground=None, alternatives=None, learned=None, rel_sigma=None) -> np.ndarray:
     """Tag positions (T, tags, 3) from ranges (T, tags, A); init (T, tags, 3), e.g. from
     multilateration. Windows are solved in order, each starting from the previous one's overlap.
     ``ground``: the training positions (:class:`GroundMap`), for ``cfg.sigma_height`` and
     ``cfg.map_start``; ``alternatives``: further starts (list of (T, tags, 3)) for
     ``cfg.map_start``; ``learned``: a learned model's tag positions (T, tags, 3) in the anchors'
-    frame, NaN at steps it has none, for ``cfg.sigma_learned``."""
+    frame, NaN at steps it has none, for ``cfg.sigma_learned``; ``rel_sigma``: each range's sigma
+    relative to ``cfg.sigma_range`` (T, tags, A), e.g. from :class:`uloc.baselines.ranging.RangeModel`
+    (None: all 1)."""
     cfg = cfg or GOConfig()
     T = len(t)
     A = anchors.shape[0]
@@ -245,16 +259,20 @@ def graph_optimize(t, ranges, anchors, init, scale=None, offset=None, cfg: GOCon
         raise ValueError("go.map_start needs go.outlier_gate and the training positions (ground map)")
     if learned is not None and learned.shape != init.shape:
         raise ValueError(f"learned positions {learned.shape} do not match the steps and tags {init.shape}")
+    if rel_sigma is not None and (rel_sigma.shape != ranges.shape or not (rel_sigma[ranges > 0] > 0).all()):
+        raise ValueError(f"rel_sigma must be positive where a range is heard, shape {ranges.shape}, "
+                         f"got {rel_sigma.shape}")
     out = init.astype(float).copy()
     step = max(cfg.window - cfg.overlap, 1)
     starts = list(range(0, max(T - cfg.overlap, 1), step))
     for i, s in enumerate(starts):
         e = min(s + cfg.window, T)
         prior = None if learned is None else learned[s:e]
-        X = solve_window(t[s:e], ranges[s:e], anchors, out[s:e], scale, offset, cfg, ground, prior)
+        rel = None if rel_sigma is None else rel_sigma[s:e]
+        X = solve_window(t[s:e], ranges[s:e], anchors, out[s:e], scale, offset, cfg, ground, prior, rel)
         if cfg.map_start is not None and alternatives:
             X = _map_start(X, t[s:e], ranges[s:e], anchors, init[s:e], [a[s:e] for a in alternatives],
-                           scale, offset, cfg, ground, prior)
+                           scale, offset, cfg, ground, prior, rel)
         out[s:e] = X
         if progress is not None:
             progress(i + 1, len(starts))

@@ -44,6 +44,19 @@ go:
                       # its pull is constant
   learned_max_anchors: 2  # that prior only at the steps at which no tag hears more anchors (null: at every step);
                       # 0.1, 1.0 and 2 chosen on a spatial hold-out of the training data (docs/experiments.md, Idea 4)
+# a range-error model from the training data's power readings (uloc.baselines.ranging; null: off):
+# per bin of first-path power (fps) and total - first-path power, the training ranges' median error
+# against the labels is subtracted from the ranges, and a range's sigma is ranging.sigma_typical (in
+# place of go.sigma_range) times its bin's spread (quantile of |error - median|) over the most
+# populated bin's; the run is tagged model=<method>_power (docs/experiments.md, Idea 5)
+ranging:
+  model: null         # null | power
+  fps_edges: [-100, -95, -90, -85]         # dBm, inner edges
+  gap_edges: [4, 6, 8, 10, 12, 15, 20]     # dB (rss - fps), inner edges
+  min_count: 100      # a bin with fewer training ranges takes its fps row's values (or the global ones)
+  quantile: 0.95      # of |error - median| per bin
+  sigma_typical: 0.03 # m, the sigma of a range in the most populated bin (the model's sigmas are relative to it);
+                      # 0.95 and 0.03 chosen on the spatial hold-out of the training data (docs/experiments.md, Idea 5)
 # a fit run's predictions.csv on the same data config: GO with a learned prior (a hybrid; null: plain GO).
 # The run is tagged model=go+<learned model> (learned_name: another name); seed= tags it with the
 # learned run's seed, so that aggregate/report average the hybrid over seeds

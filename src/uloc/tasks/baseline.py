@@ -3,12 +3,15 @@
     python -m uloc baseline method=go data=mcd [anchors=surveyed|calibrated]
     python -m uloc baseline method=multilateration data=mcd
     python -m uloc baseline method=go data=mcd learned=<fit run>/predictions.csv
+    python -m uloc baseline method=go data=mcd ranging.model=power [learned=...]
 
 With ``learned=``, GO is a hybrid: at the steps at which no tag hears more than
 ``go.learned_max_anchors`` anchors, each tag's position is also tied to the learned model's
 estimate for the window ending at that step (its causal output), so that through an outage the
 learner supplies what the ranges leave open; where the ranges fix the position GO stays pure
-geometry (``GOConfig``).
+geometry (``GOConfig``). With ``ranging.model=power`` each range is corrected by, and weighted
+with, a range-error model fitted on the training sequences' power readings
+(``uloc.baselines.ranging``).
 """
 
 from __future__ import annotations
@@ -23,12 +26,14 @@ from tqdm import tqdm
 from uloc.baselines.calibration import calibrate_anchors
 from uloc.baselines.geometry import interpolate_gaps, multilaterate
 from uloc.baselines.go import GOConfig, GroundMap, graph_optimize
+from uloc.baselines.ranging import RangeModel, fit_range_model
 from uloc.errors import ULocError
 from uloc.tasks import common
 
 log = logging.getLogger("uloc")
 METHODS = ("go", "multilateration")
 ANCHORS = ("surveyed", "calibrated")
+RANGING = (None, "power")
 
 
 def _start(seq_t, ranges, anchors, scale, offset, go_cfg):
@@ -40,7 +45,8 @@ def _start(seq_t, ranges, anchors, scale, offset, go_cfg):
     return np.stack([p for p, _ in solved], axis=1)
 
 
-def _estimate(method, seq_t, ranges, anchors, scale, offset, go_cfg, desc, ground=None, learned=None):
+def _estimate(method, seq_t, ranges, anchors, scale, offset, go_cfg, desc, ground=None, learned=None,
+              rel_sigma=None):
     """Tag positions (T, tags, 3) in the anchors' frame."""
     init = _start(seq_t, ranges, anchors, scale, offset, go_cfg if method == "go" else None)
     if method == "multilateration":
@@ -60,18 +66,59 @@ def _estimate(method, seq_t, ranges, anchors, scale, offset, go_cfg, desc, groun
 
     try:
         return graph_optimize(seq_t, ranges, anchors, init, scale, offset, go_cfg, progress, ground, alternatives,
-                              learned)
+                              learned, rel_sigma)
     finally:
         bar.close()
+
+
+def _power(seq, dm, path_hint: str):
+    """The sequence's (T, tags, A, 2) power readings, or a one-line error naming it."""
+    if seq.power is None:
+        raise ULocError(f"ranging.model=power: sequence {seq.name} ({seq.path or path_hint}) has no power readings "
+                        "(fps/rss columns)")
+    return seq.power[:, list(dm.tag_index)]
+
+
+def _fit_ranging(cfg, dm, train, positions, anchors, scale, offset) -> RangeModel:
+    """The range-error model of ``ranging.model=power`` from the training sequences; positions
+    (R, tags, 3) are their labels in the anchors' frame."""
+    ranges = np.concatenate([s.ranges[:, list(dm.tag_index)] for s in train])
+    power = np.concatenate([_power(s, dm, "training data") for s in train])
+    r = cfg.ranging
+    try:
+        model = fit_range_model(positions, ranges, power, anchors, scale, offset, fps_edges=list(r.fps_edges),
+                                gap_edges=list(r.gap_edges), min_count=int(r.min_count), quantile=float(r.quantile))
+    except ValueError as e:
+        raise ULocError(f"ranging.model=power: {e}") from None
+    print(f"[uloc] range model from {int(model.count.sum()):,} training ranges: median error "
+          f"{model.global_bias:.2f} m, |deviation| q{float(r.quantile):g} {model.global_spread:.2f} m, "
+          f"in the most populated bin {model.ref_spread:.2f} m (a range's sigma: ranging.sigma_typical "
+          f"{float(r.sigma_typical):g} m x its bin's / that); "
+          "bias/spread m (count) per bin:")
+    print(model.table(), flush=True)
+    return model
+
+
+def _apply_ranging(model: RangeModel | None, ranges, power):
+    """(ranges less each bin's bias, each range's sigma relative to a typical range's, i.e. to
+    ranging.sigma_typical); (ranges, None) without a model. A corrected range stays > 0 (heard)."""
+    if model is None:
+        return ranges, None
+    heard = ranges > 0
+    corrected = np.where(heard, np.maximum(ranges - model.bias_of(power), 1e-3), 0.0)
+    return corrected, np.where(heard, model.relative_sigma(power), 1.0)
 
 
 def baseline(cfg):
     common.quiet_known_warnings()
     method, which = str(cfg.method), str(cfg.anchors)
+    ranging = cfg.ranging.model
     if method not in METHODS:
         raise ULocError(f"method={method}: choose from {', '.join(METHODS)}")
     if which not in ANCHORS:
         raise ULocError(f"anchors={which}: choose from {', '.join(ANCHORS)}")
+    if ranging not in RANGING:
+        raise ULocError(f"ranging.model={ranging}: choose from null, power")
     go_cfg = GOConfig(**{f.name: cfg.go[f.name] for f in fields(GOConfig) if f.name in cfg.go})
     if method == "go" and go_cfg.init_gaps not in ("hold", "interpolate"):
         raise ULocError(f"go.init_gaps={go_cfg.init_gaps}: choose hold or interpolate")
@@ -97,11 +144,12 @@ def baseline(cfg):
     label_in_l = getattr(dm, "label_source", "gndtruth") == "slamprior"
     extra: dict[str, float] = {}
     needs_ground = method == "go" and (go_cfg.sigma_height is not None or go_cfg.map_start is not None)
-    needs_train = which == "calibrated" or needs_ground
+    needs_train = which == "calibrated" or needs_ground or ranging is not None
     train = dm.drop_holdout(dm.load_sequences("train")) if needs_train else []
     if needs_train and not train:
-        raise ULocError(f"{'anchors=calibrated' if which == 'calibrated' else 'go.sigma_height / go.map_start'} needs "
-                        "training sequences (data.train)")
+        what = ("anchors=calibrated" if which == "calibrated" else "ranging.model=power" if ranging is not None
+                else "go.sigma_height / go.map_start")
+        raise ULocError(f"{what} needs training sequences (data.train)")
     train_pos = np.concatenate([s.pos[:, list(dm.tag_index)] for s in train]) if train else None
     if which == "surveyed":
         anchors, scale, offset = site.anchors, None, None  # frame G
@@ -126,10 +174,12 @@ def baseline(cfg):
             bad = [str(a) for a in np.flatnonzero(np.isnan(anchors[:, 0]))]
             raise ULocError(f"anchors=calibrated: anchors {', '.join(bad)} have too few training ranges to calibrate")
 
-    ground = None
-    if needs_ground:
-        # the prior map's terrain in the anchors' frame (G for surveyed anchors)
-        ground = GroundMap(dm.label_to_g(site)(train_pos.reshape(-1, 3)) if which == "surveyed" else train_pos)
+    # the training positions in the anchors' frame (G for surveyed anchors)
+    train_in_a = None if train_pos is None else dm.label_to_g(site)(train_pos) if which == "surveyed" else train_pos
+    ground = GroundMap(train_in_a.reshape(-1, 3)) if needs_ground else None  # the prior map's terrain
+    model = None if ranging is None else _fit_ranging(cfg, dm, train, train_in_a, anchors, scale, offset)
+    if model is not None:  # the model's sigmas are relative to a typical range's: ranging.sigma_typical
+        go_cfg = replace(go_cfg, sigma_range=float(cfg.ranging.sigma_typical))
     split = dm.splits["test"]
     seqs = {s.name: s for s in dm.load_sequences("test")}
     ends = split.starts + dm.seq_len - 1
@@ -147,18 +197,21 @@ def baseline(cfg):
     for i, name in enumerate(split.names):
         seq = seqs[name]
         rows = split.row_seq == i
-        est = _estimate(method, seq.t, seq.ranges[:, list(dm.tag_index)], anchors, scale, offset, go_cfg, name,
-                        ground, None if learned_rows is None else learned_rows[rows])
+        ranges, rel_sigma = _apply_ranging(model, seq.ranges[:, list(dm.tag_index)],
+                                           None if model is None else _power(seq, dm, "test data"))
+        est = _estimate(method, seq.t, ranges, anchors, scale, offset, go_cfg, name,
+                        ground, None if learned_rows is None else learned_rows[rows], rel_sigma)
         pred[rows] = to_label(est).reshape(len(seq), -1)
     elapsed = time.perf_counter() - t0
     print(f"[uloc] {method} ({which} anchors): {elapsed:.1f} s for {len(split.t):,} steps", flush=True)
 
     predictions = {"seq": split.seq_ids, "end": ends, "pred": pred[ends], "target": split.y[ends]}
-    name = method
+    name = method if ranging is None else f"{method}_{ranging}"  # e.g. go_power
     if learned_frame is not None:  # a hybrid: tagged apart from plain GO, e.g. go+mamba
-        name = f"{method}+{common.run_name(str(learned_path), cfg.get('learned_name'), 'model.name')}"
+        name = f"{name}+{common.run_name(str(learned_path), cfg.get('learned_name'), 'model.name')}"
     tags = common.run_tags(cfg, dm, name)
     tags["anchors"] = which
+    tags["ranging"] = str(ranging)
     extra["baseline/seconds"] = elapsed
     metrics = common.finish_estimates(cfg, dm, predictions, name, tags, extra)
     return metrics, {"datamodule": dm, "predictions": predictions}

@@ -1,10 +1,10 @@
 # @package _global_
-# The best MCD recipe so far (docs/experiments.md, Idea 4): GO with a learned prior. Its learned
-# half is this config, hybrid_mcd (Mamba, Gaussian head, 20 epochs) with the cosine schedule;
-# the learner's estimates then tie GO's positions at the steps at which no tag hears more than
-# two anchors:
+# The best MCD recipe so far (docs/experiments.md, Ideas 4 and 5): GO with the power range model
+# and a learned prior. Its learned half is this config, hybrid_mcd (Mamba, Gaussian head, 20
+# epochs) with the cosine schedule; the learner's estimates then tie GO's positions at the steps
+# at which no tag hears more than two anchors:
 #   python -m uloc fit experiment=go_prior_mcd seed=0 hydra.run.dir=<run>
-#   python -m uloc baseline method=go data=mcd learned=<run>/predictions.csv seed=0
+#   python -m uloc baseline method=go data=mcd ranging.model=power learned=<run>/predictions.csv seed=0
 # (the recorded runs used the pure-PyTorch scan: add model.net.scan=fast to rerun them exactly)
 defaults:
   - hybrid_mcd
