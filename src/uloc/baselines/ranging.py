@@ -2,14 +2,15 @@
 
 Each range comes with the first-path power (fps) and the total received power (rss), in dBm. A
 weak first path and a large gap between the total and the first-path power are the usual signs of
-a non-line-of-sight range: on MCD's training sequences 1 % of the ranges with fps >= -85 dBm are
-more than 1 m long, 49 % of those with fps < -100 dBm (docs/experiments.md, Idea 5). The model is
-a table over (fps, rss - fps) bins of the training ranges' errors against the labelled positions:
-per bin the median error (a bias, subtracted from the ranges) and a quantile of the absolute
-deviation from it (a spread). In GO a range's sigma is ``go.sigma_range`` times its bin's spread
-relative to the spread of the bin with the most training ranges (the typical range), so
-``go.sigma_range`` stays the sigma of a typical range and a multipath-prone bin's ranges get
-proportionally less weight.
+a non-line-of-sight range. The model is a table over (fps, rss - fps) bins of the training
+ranges' errors against the labelled positions: per bin the median error (a bias, subtracted from
+the ranges) and a quantile of the absolute deviation from it (a spread). In GO a range's sigma is
+``GOConfig.sigma_range`` (the ``baseline`` task sets it to ``ranging.sigma_typical``) times its
+bin's spread relative to the spread of the bin with the most training ranges, so that sigma stays
+a typical range's and a multipath-prone bin's ranges get proportionally less weight. On MCD's
+seven training sequences (quantile 0.95) the most populated bin (fps >= -85 dBm, rss - fps < 4 dB)
+reads 0.17 m long with a spread of 0.60 m, the bins with fps < -100 dBm 0.7-1.7 m long with
+spreads of 26-139 m (docs/experiments.md, Idea 5).
 
 A lookup table and not a regression or a learned layer: the error distributions are skewed and
 heavy-tailed (a mixture of line-of-sight and multipath), and a median and a quantile per bin
