@@ -90,16 +90,18 @@ def robust_weights(r: np.ndarray, loss: str, c: float) -> np.ndarray:
 
 def _range_sigma(ranges, cfg: GOConfig, rel_sigma=None):
     """Each heard range's sigma (m), in the order of ``_range_residuals``: ``cfg.sigma_range``,
-    times ``rel_sigma`` (T, tags, A) where a range model gives one."""
+    times ``rel_sigma`` (T, tags, A) where a range model gives one (fixed per window: computed
+    once, not in every residual evaluation)."""
     if rel_sigma is None:
         return cfg.sigma_range
     return cfg.sigma_range * rel_sigma[ranges > 0]
 
 
-def _range_residuals(P, ranges, anchors, scale, offset, cfg: GOConfig, rel_sigma=None):
+def _range_residuals(P, ranges, anchors, scale, offset, sigma):
+    """The heard ranges' residuals divided by ``sigma`` (m: a scalar, or one per heard range)."""
     heard = ranges > 0  # (T, tags, A)
     dist = np.linalg.norm(P[:, :, None, :] - anchors[None, None], axis=-1)  # (T, tags, A)
-    return ((scale * dist + offset - ranges)[heard]) / _range_sigma(ranges, cfg, rel_sigma)
+    return ((scale * dist + offset - ranges)[heard]) / sigma
 
 
 def _learned_residuals(P, learned, cfg: GOConfig):
@@ -109,10 +111,11 @@ def _learned_residuals(P, learned, cfg: GOConfig):
 
 
 def _residuals(x, t, ranges, anchors, scale, offset, cfg: GOConfig, n_tags: int, sqrt_w, z_ground=None,
-               learned=None, sqrt_w_learned=None, rel_sigma=None):
+               learned=None, sqrt_w_learned=None, sigma=None):
     T = len(t)
     P = x.reshape(T, n_tags, 3)
-    res = [_range_residuals(P, ranges, anchors, scale, offset, cfg, rel_sigma) * sqrt_w]
+    sigma = cfg.sigma_range if sigma is None else sigma
+    res = [_range_residuals(P, ranges, anchors, scale, offset, sigma) * sqrt_w]
     if z_ground is not None:  # no factor (a zero residual) where the map has no ground height
         on_map = np.isfinite(z_ground)
         res.append(np.where(on_map, (P[..., 2] - np.where(on_map, z_ground, 0.0)) / cfg.sigma_height, 0.0).ravel())
@@ -185,15 +188,16 @@ def solve_window(t, ranges, anchors, x0, scale, offset, cfg: GOConfig, ground=No
     x = x0.ravel().astype(float)
     rounds = 1 if cfg.loss == "linear" and cfg.sigma_height is None else cfg.irls_iters
     gate_rounds = 0 if cfg.outlier_gate is None else cfg.gate_iters
+    sigma = _range_sigma(ranges, cfg, rel_sigma)
     learned_on = None  # (T, 1): the steps that get the learned prior (the ranges heard are fixed)
     if learned is not None and cfg.learned_max_anchors is not None:
         learned_on = ((ranges > 0).sum(axis=-1).max(axis=1) <= cfg.learned_max_anchors)[:, None]
     for i in range(rounds + gate_rounds):
         P = x.reshape(T, n_tags, 3)
-        r = _range_residuals(P, ranges, anchors, scale, offset, cfg, rel_sigma)
+        r = _range_residuals(P, ranges, anchors, scale, offset, sigma)
         w = robust_weights(r, cfg.loss, cfg.f_scale)
         if i >= rounds:  # the gate's rounds: residuals in metres
-            w = w * (np.abs(r) * _range_sigma(ranges, cfg, rel_sigma) <= cfg.outlier_gate)
+            w = w * (np.abs(r) * sigma <= cfg.outlier_gate)
         sqrt_w = np.sqrt(w)
         # the ground height under the current estimate, held fixed within a round
         z_ground = None if cfg.sigma_height is None else ground(P[..., :2].reshape(-1, 2)).reshape(T, n_tags)
@@ -206,7 +210,7 @@ def solve_window(t, ranges, anchors, x0, scale, offset, cfg: GOConfig, ground=No
         x = least_squares(
             _residuals, x,
             args=(t, ranges, anchors, scale, offset, cfg, n_tags, sqrt_w, z_ground, learned, sqrt_w_learned,
-                  rel_sigma),
+                  sigma),
             jac_sparsity=sparsity, method="trf", tr_solver="lsmr", max_nfev=cfg.max_nfev, x_scale="jac",
         ).x
     return x.reshape(T, n_tags, 3)
@@ -216,7 +220,7 @@ def _gated_cost(X, ranges, anchors, scale, offset, cfg: GOConfig) -> float:
     """Sum over the heard ranges of min(residual, gate)^2 in m^2: a truncated loss, so a range
     that a solution leaves out costs the same whatever its error (unweighted: every range's
     residual in metres)."""
-    r = _range_residuals(X, ranges, anchors, scale, offset, cfg) * cfg.sigma_range
+    r = _range_residuals(X, ranges, anchors, scale, offset, 1.0)
     return float(np.minimum(r**2, cfg.outlier_gate**2).sum())
 
 
