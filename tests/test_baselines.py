@@ -215,9 +215,9 @@ def test_range_model_learns_the_nlos_bias_from_power_and_go_uses_it():
         [1.0, model.spread[1, 1] / model.spread[1, 0]])
     assert model.bias[0, 0] == model.global_bias  # an empty bin (and row) takes the global values
     t, pos, ranges, power = _sim_with_power(cfg, anchors, 800, rng)
+    corrected, rel = model.apply(ranges, power)
     heard = ranges > 0
-    corrected = np.where(heard, np.maximum(ranges - model.bias_of(power), 1e-3), 0.0)
-    rel = np.where(heard, model.relative_sigma(power), 1.0)
+    assert ((corrected > 0) == heard).all() and (rel[~heard] == 1.0).all()
     err = {}
     for name, r, rs in (("plain", ranges, None), ("model", corrected, rel)):
         init = np.stack([multilaterate(r[:, k], anchors)[0] for k in range(2)], 1)

@@ -52,6 +52,14 @@ class RangeModel:
         """Per-range spread relative to the most populated bin's (1 = a typical range)."""
         return self._lookup(self.spread, self.global_spread, power) / self.ref_spread
 
+    def apply(self, ranges: np.ndarray, power: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(ranges less their bins' bias, each range's sigma relative to a typical range's) for
+        ranges (..., A) with 0 = none and their power (..., A, 2); a corrected range stays > 0
+        (heard), and unheard cells get sigma 1."""
+        heard = ranges > 0
+        corrected = np.where(heard, np.maximum(ranges - self.bias_of(power), 1e-3), 0.0)
+        return corrected, np.where(heard, self.relative_sigma(power), 1.0)
+
     def table(self) -> str:
         """The fitted table, one line per fps bin: bias / spread (count) per gap bin."""
         def label(edges, k, unit):

@@ -99,16 +99,6 @@ def _fit_ranging(cfg, dm, train, positions, anchors, scale, offset) -> RangeMode
     return model
 
 
-def _apply_ranging(model: RangeModel | None, ranges, power):
-    """(ranges less each bin's bias, each range's sigma relative to a typical range's, i.e. to
-    ranging.sigma_typical); (ranges, None) without a model. A corrected range stays > 0 (heard)."""
-    if model is None:
-        return ranges, None
-    heard = ranges > 0
-    corrected = np.where(heard, np.maximum(ranges - model.bias_of(power), 1e-3), 0.0)
-    return corrected, np.where(heard, model.relative_sigma(power), 1.0)
-
-
 def baseline(cfg):
     common.quiet_known_warnings()
     method, which = str(cfg.method), str(cfg.anchors)
@@ -197,8 +187,9 @@ def baseline(cfg):
     for i, name in enumerate(split.names):
         seq = seqs[name]
         rows = split.row_seq == i
-        ranges, rel_sigma = _apply_ranging(model, seq.ranges[:, list(dm.tag_index)],
-                                           None if model is None else _power(seq, dm, "test data"))
+        ranges, rel_sigma = seq.ranges[:, list(dm.tag_index)], None
+        if model is not None:  # sigmas relative to ranging.sigma_typical
+            ranges, rel_sigma = model.apply(ranges, _power(seq, dm, "test data"))
         est = _estimate(method, seq.t, ranges, anchors, scale, offset, go_cfg, name,
                         ground, None if learned_rows is None else learned_rows[rows], rel_sigma)
         pred[rows] = to_label(est).reshape(len(seq), -1)
