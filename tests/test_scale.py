@@ -135,3 +135,28 @@ def test_joblib_launcher_runs_seeds_in_parallel_and_aggregates(tmp_path):
     sweep_id = (tmp_path / "sweep" / ".uloc_sweep_id").read_text().strip()
     assert len(children) == 2 and {r.data.tags.get("sweep") for r in children} == {sweep_id}
     assert all(r.info.status == "FINISHED" for r in runs)
+
+
+def _log_one_run(uri: str) -> str:
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.create({"logger": {"mlflow": {
+        "_target_": "lightning.pytorch.loggers.MLFlowLogger", "experiment_name": "together",
+        "tracking_uri": uri, "artifact_location": None}}})
+    logger = common.build_loggers(cfg, {"model": "x"})[0]
+    logger.log_metrics({"m": 1.0})
+    logger.finalize("success")
+    return logger.run_id
+
+
+def test_separate_runs_started_together_share_a_new_sqlite_store(tmp_path):
+    # separate processes (not one sweep) that open a new SQLite store at once: without the lock
+    # around the store's creation they raced to migrate it ("table ... already exists")
+    import multiprocessing
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    with multiprocessing.get_context("spawn").Pool(3) as pool:
+        run_ids = pool.map(_log_one_run, [uri] * 3)
+    client = mlflow.MlflowClient(uri)
+    runs = client.search_runs([client.get_experiment_by_name("together").experiment_id])
+    assert sorted(r.info.run_id for r in runs) == sorted(run_ids) and len(set(run_ids)) == 3

@@ -159,6 +159,11 @@ def build_loggers(cfg: DictConfig, tags: dict[str, str], run_id: str | None = No
             continue
         kwargs = {}
         if "MLFlowLogger" in str(lcfg._target_):
+            if str(lcfg.get("tracking_uri") or "").startswith("sqlite:///"):
+                try:  # separate runs started together on a new store: one creates it, the others wait
+                    prepare_mlflow_store(lcfg, str(lcfg.experiment_name))
+                except Exception as exc:  # the logger below reports a broken store in one line
+                    log.debug("MLflow store not prepared: %s", exc)
             kwargs["tags"] = tags
             location = artifact_location(lcfg)
             if location:
@@ -183,19 +188,47 @@ def artifact_location(lcfg) -> str | None:
     return None
 
 
+@contextlib.contextmanager
+def _store_lock(uri: str):
+    """An exclusive lock between the processes of this machine on a SQLite store (a file in the
+    temporary directory named after the database's path, so nothing is left beside the store);
+    no lock for other stores or where ``fcntl`` is missing (Windows)."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        fcntl = None
+    if fcntl is None or not uri.startswith("sqlite:///"):
+        yield
+        return
+    import hashlib
+    import tempfile
+
+    db = os.path.abspath(uri[len("sqlite:///"):])
+    lock = Path(tempfile.gettempdir()) / f"uloc-mlflow-{hashlib.sha1(db.encode()).hexdigest()[:16]}.lock"
+    with open(lock, "a") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
 def prepare_mlflow_store(lcfg, experiment: str) -> None:
-    """Create the store's schema and the experiment once, before parallel jobs start: jobs that
-    start together would otherwise race to migrate a new SQLite store or to create the
-    experiment."""
+    """Create the store's schema and the experiment once, under a lock between processes (the
+    sweep callback calls it before a sweep's jobs start, every run before it logs): runs that start
+    together would otherwise race to migrate a new SQLite store ("table ... already exists") or to
+    create the experiment."""
     import mlflow
 
-    client = mlflow.MlflowClient(str(lcfg.tracking_uri))
-    if client.get_experiment_by_name(experiment) is None:
-        try:
-            client.create_experiment(experiment, artifact_location=artifact_location(lcfg))
-        except mlflow.exceptions.MlflowException:
-            if client.get_experiment_by_name(experiment) is None:  # not a lost race: a real error
-                raise
+    uri = str(lcfg.tracking_uri)
+    with _store_lock(uri):
+        client = mlflow.MlflowClient(uri)
+        if client.get_experiment_by_name(experiment) is None:
+            try:
+                client.create_experiment(experiment, artifact_location=artifact_location(lcfg))
+            except mlflow.exceptions.MlflowException:
+                if client.get_experiment_by_name(experiment) is None:  # not a lost race: a real error
+                    raise
 
 
 def build_callbacks(cfg: DictConfig, monitor: str) -> list:
