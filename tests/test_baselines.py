@@ -13,7 +13,7 @@ from conftest import compose_cfg, run_cli
 
 from uloc.baselines.calibration import calibrate_anchors
 from uloc.baselines.geometry import multilaterate
-from uloc.baselines.go import GOConfig, GroundMap, graph_optimize
+from uloc.baselines.go import GOConfig, GroundMap, graph_optimize, smooth_learned
 from uloc.baselines.ranging import fit_range_model
 from uloc.data.sim import SimConfig, sim_anchors, sim_sequence
 
@@ -112,6 +112,35 @@ def test_learned_prior_fills_a_few_anchor_stretch_and_yields_to_the_ranges():
         graph_optimize(t, few, anchors, init, cfg=cfg)
     with pytest.raises(ValueError, match="learned"):
         graph_optimize(t, few, anchors, init, cfg=cfg, learned=pos[:10])
+
+
+def test_smoothed_learned_prior_drops_a_jumpy_learners_jumps():
+    # the running median keeps a steady drive and drops isolated jumps; NaN steps stay out
+    line = np.zeros((60, 2, 3))
+    line[:, :, 0] = np.arange(60.0)[:, None] * 0.3  # 0.3 m per step
+    jumpy = line.copy()
+    jumpy[[15, 30, 31, 45], :, 1] += 25.0
+    jumpy[:5] = np.nan
+    smooth = smooth_learned(jumpy, 3)
+    assert np.isnan(smooth[:5]).all()
+    np.testing.assert_allclose(smooth[8:-3], line[8:-3], atol=0.3 + 1e-9)  # within a step of the line
+    np.testing.assert_array_equal(smooth_learned(line, 0), line)
+    with pytest.raises(ValueError, match="learned_smooth"):
+        smooth_learned(line, -1)
+    # in an outage (no anchor heard) a learner that is 20 m off at 40 % of its steps drags GO; from its
+    # running median much less
+    _, anchors, t, pos, ranges = simulate(rows=800, seed=4)
+    few = few_anchor_stretch(ranges, 300, 500, np.array([], int))
+    init = np.stack([multilaterate(few[:, k], anchors)[0] for k in range(2)], 1)
+    rng = np.random.default_rng(0)
+    learned = pos + rng.normal(0.0, 0.5, pos.shape)
+    learned[rng.random(len(pos)) < 0.4] += np.array([20.0, 0.0, 0.0])
+    learned[:20] = np.nan
+    stretch = slice(300, 500)
+    raw = graph_optimize(t, few, anchors, init, cfg=GOConfig(sigma_learned=1.0), learned=learned)
+    med = graph_optimize(t, few, anchors, init, cfg=GOConfig(sigma_learned=1.0, learned_smooth=10), learned=learned)
+    e_raw, e_med = rmse_mid(raw[stretch], pos[stretch]), rmse_mid(med[stretch], pos[stretch])
+    assert e_med < 0.75 * e_raw, (e_med, e_raw)  # 1.53 m -> 1.05 m
 
 
 def test_ground_map_is_the_nearest_training_height_on_the_map_only():

@@ -74,6 +74,12 @@ class GOConfig:
     # or at the steps where one tag hears two, drew GO onto the learner's wrong place there
     # (docs/experiments.md, Idea 4)
     learned_max_anchors: int | None = None
+    # ... from the learner's running median (None: its raw estimates): per tag and axis over
+    # 2 * learned_smooth + 1 steps. The learner's window ends are 50 ms apart and its single-window
+    # errors come and go (tens of metres from one window to the next where few anchors are heard:
+    # its input is near empty); a median keeps a steady drive's positions (that of a monotone
+    # stretch is its middle value) and drops the jumps
+    learned_smooth: int | None = None
 
 
 def robust_weights(r: np.ndarray, loss: str, c: float) -> np.ndarray:
@@ -108,6 +114,21 @@ def _learned_residuals(P, learned, cfg: GOConfig):
     """(T, tags, 3) whitened offsets from the learned positions; zero where there are none (NaN)."""
     known = np.isfinite(learned).all(axis=-1, keepdims=True)
     return np.where(known, (P - np.where(known, learned, 0.0)) / cfg.sigma_learned, 0.0)
+
+
+def smooth_learned(learned: np.ndarray, half_width: int) -> np.ndarray:
+    """The learned positions (T, tags, 3) after a running median over 2 * half_width + 1 steps, per
+    tag and axis; the steps without a position (NaN: before the first window ends) are left out
+    and stay NaN. The ends repeat the first and last positions (no shrinking of the window)."""
+    from scipy.ndimage import median_filter
+
+    if half_width < 0:
+        raise ValueError(f"go.learned_smooth must be >= 0 steps, got {half_width}")
+    known = np.isfinite(learned).all(axis=(1, 2))
+    out = learned.astype(float).copy()
+    if known.any():
+        out[known] = median_filter(out[known], size=(2 * int(half_width) + 1, 1, 1), mode="nearest")
+    return out
 
 
 def _residuals(x, t, ranges, anchors, scale, offset, cfg: GOConfig, n_tags: int, sqrt_w, z_ground=None,
@@ -266,6 +287,8 @@ def graph_optimize(t, ranges, anchors, init, scale=None, offset=None, cfg: GOCon
     if rel_sigma is not None and (rel_sigma.shape != ranges.shape or not (rel_sigma[ranges > 0] > 0).all()):
         raise ValueError(f"rel_sigma must be positive where a range is heard, shape {ranges.shape}, "
                          f"got {rel_sigma.shape}")
+    if learned is not None and cfg.learned_smooth is not None:  # over the whole sequence, once
+        learned = smooth_learned(learned, cfg.learned_smooth)
     out = init.astype(float).copy()
     step = max(cfg.window - cfg.overlap, 1)
     starts = list(range(0, max(T - cfg.overlap, 1), step))

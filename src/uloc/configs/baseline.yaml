@@ -44,6 +44,8 @@ go:
                       # its pull is constant
   learned_max_anchors: 2  # that prior only at the steps at which no tag hears more anchors (null: at every step);
                       # 0.1, 1.0 and 2 chosen on a spatial hold-out of the training data (docs/experiments.md, Idea 4)
+  learned_smooth: null  # steps: that prior from the learner's running median over 2k+1 steps (null: its raw
+                      # estimates)
 # a range-error model from the training data's power readings (uloc.baselines.ranging; null: off):
 # per bin of first-path power (fps) and total - first-path power, the training ranges' median error
 # against the labels is subtracted from the ranges, and a range's sigma is ranging.sigma_typical (in
