@@ -51,10 +51,11 @@ TINY_SIM = [
 ]
 
 
-def run_cli(args, cwd, env_extra=None, timeout=300):
-    """``python -m uloc <args>`` in a subprocess (ULOC_DEBUG unset: the one-line errors)."""
-    env = {**os.environ, **(env_extra or {})}
-    env.pop("ULOC_DEBUG", None)
+def run_cli(args, cwd, env_extra=None, timeout=300, unset=("ULOC_DEBUG",)):
+    """``python -m uloc <args>`` in a subprocess, with the variables in ``unset`` removed from
+    this process's environment (ULOC_DEBUG: the one-line errors) and then ``env_extra`` added."""
+    env = {k: v for k, v in os.environ.items() if k not in unset}
+    env.update(env_extra or {})
     return subprocess.run([sys.executable, "-m", "uloc", *args], cwd=cwd, env=env,
                           capture_output=True, text=True, timeout=timeout)
 

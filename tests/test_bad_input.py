@@ -4,14 +4,12 @@ the project's own error type."""
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import run_cli
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -68,10 +66,7 @@ CASES = ["columns", "text", "nan", "inf", "negative", "duplicate_t", "decreasing
 
 
 def run_uloc(verb, args, cwd, env_extra=None):
-    env = {k: v for k, v in os.environ.items() if k != "ULOC_DEBUG"}
-    env.update(env_extra or {})
-    return subprocess.run([sys.executable, "-m", "uloc", verb, "logger=none", *args], cwd=cwd, env=env,
-                          capture_output=True, text=True, timeout=300)
+    return run_cli([verb, "logger=none", *args], cwd, env_extra)
 
 
 def run_fit(args, cwd, env_extra=None):
@@ -141,10 +136,8 @@ def test_sequence_named_but_absent(tmp_path, clean_root):
 
 
 def test_debug_flag_shows_traceback(tmp_path):
-    env = {**os.environ, "ULOC_DEBUG": "1", "ULOC_DATA_DIR": str(tmp_path / "absent")}
-    res = subprocess.run([sys.executable, "-m", "uloc", "fit", "data=mcd", "logger=none",
-                          f"hydra.run.dir={tmp_path / 'run'}"], cwd=tmp_path, env=env, capture_output=True,
-                         text=True, timeout=300)
+    res = run_cli(["fit", "data=mcd", "logger=none", f"hydra.run.dir={tmp_path / 'run'}"], tmp_path,
+                  {"ULOC_DEBUG": "1", "ULOC_DATA_DIR": str(tmp_path / "absent")})
     assert res.returncode != 0 and "Traceback" in res.stderr
 
 

@@ -3,16 +3,13 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 
 import numpy as np
 import pandas as pd
 import pytest
 import torch
 import torch.nn.functional as F
-from conftest import TINY_SIM
+from conftest import TINY_SIM, run_cli
 
 from uloc.evaluation.uncertainty import gaussian_scores, nominal_region, reliability_curve
 from uloc.models.module import UWBLocalizer
@@ -148,9 +145,7 @@ def test_export_equals_the_original(tmp_path, net, head, fmt):
 
 
 def _uloc(cwd, *args):
-    env = {k: v for k, v in os.environ.items() if k != "ULOC_DEBUG"}
-    return subprocess.run([sys.executable, "-m", "uloc", *args], cwd=cwd, env=env, capture_output=True,
-                          text=True, timeout=600)
+    return run_cli(list(args), cwd, timeout=600)
 
 
 @pytest.mark.slow

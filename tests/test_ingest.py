@@ -178,28 +178,22 @@ def test_broken_bags(tmp_path):
 
 
 def test_cli_ingest(tmp_path):
-    import os
-    import subprocess
-    import sys
+    from conftest import run_cli
 
     t0 = 1700000000.0
     write_bag(tmp_path / "a.bag", [(t0 + 0.05 * i, i % 2, [(1, 4, 10.0 + i, -80, -80)]) for i in range(40)])  # read through the folder
     poses = write_poses(tmp_path / "p.csv", np.array([t0 - 1, t0 + 20]), np.zeros((2, 3)),
                         np.array([[0, 0, 0, 1.0]] * 2))
-    env = {k: v for k, v in os.environ.items() if k != "ULOC_DEBUG"}
-    res = subprocess.run([sys.executable, "-m", "uloc", "ingest", f"bag={tmp_path}", f"poses={poses}",
-                          f"out={tmp_path / 'o.csv'}", f"hydra.run.dir={tmp_path / 'run'}"], cwd=tmp_path, env=env,
-                         capture_output=True, text=True, timeout=300)
+    res = run_cli(["ingest", f"bag={tmp_path}", f"poses={poses}", f"out={tmp_path / 'o.csv'}",
+                   f"hydra.run.dir={tmp_path / 'run'}"], tmp_path)
     assert res.returncode == 0, res.stderr[-2000:]
     assert "rows written: 40" in res.stdout and "4: 20/20" in res.stdout
     assert len(read_mcd_csv(tmp_path / "o.csv")) == 40
-    res = subprocess.run([sys.executable, "-m", "uloc", "ingest", f"bag={tmp_path / 'nope.bag'}", f"poses={poses}",
-                          f"out={tmp_path / 'o2.csv'}", f"hydra.run.dir={tmp_path / 'run2'}"], cwd=tmp_path, env=env,
-                         capture_output=True, text=True, timeout=300)
+    res = run_cli(["ingest", f"bag={tmp_path / 'nope.bag'}", f"poses={poses}", f"out={tmp_path / 'o2.csv'}",
+                   f"hydra.run.dir={tmp_path / 'run2'}"], tmp_path)
     assert res.returncode != 0 and "Traceback" not in res.stderr
     assert [ln for ln in res.stderr.splitlines() if ln.startswith("uloc: error:")] == [
         f"uloc: error: bag={tmp_path / 'nope.bag'}: file not found"]
-    help_text = subprocess.run([sys.executable, "-m", "uloc", "ingest", "--help"], capture_output=True, text=True,
-                               timeout=120).stdout
+    help_text = run_cli(["ingest", "--help"], tmp_path, timeout=120).stdout
     for option in ("bag=", "poses=", "out=", "tag_topics", "anchor_ids", "anchor_roles", "bin_s", "levers.0"):
         assert option in help_text

@@ -32,15 +32,10 @@ def test_step_lr_schedule():
 
 
 def _sweep(tmp_path, seeds="0,1"):
-    import subprocess
-    import sys
+    from conftest import TINY_SIM, run_cli
 
-    from conftest import TINY_SIM
-
-    env = {k: v for k, v in os.environ.items() if k != "ULOC_DEBUG"}
-    res = subprocess.run([sys.executable, "-m", "uloc", "fit", "-m", "model=gru", *TINY_SIM, f"seed={seeds}",
-                          f"hydra.sweep.dir={tmp_path / 'sweep'}"], cwd=tmp_path, env=env,
-                         capture_output=True, text=True, timeout=600)
+    res = run_cli(["fit", "-m", "model=gru", *TINY_SIM, f"seed={seeds}", f"hydra.sweep.dir={tmp_path / 'sweep'}"],
+                  tmp_path, timeout=600)
     assert res.returncode == 0, res.stderr[-3000:]
     return res
 
@@ -71,17 +66,12 @@ def test_seed_sweep_aggregates_into_parent_run(tmp_path):
     assert {"plots/error_cdf.png", "plots/curves.png", "plots/trajectory_sim_test_0.png"} <= plots
 
     # report and aggregate read the same store; a missing seed is named
-    env = {k: v for k, v in os.environ.items() if k != "ULOC_DEBUG"}
-    import subprocess
-    import sys
+    from conftest import run_cli
 
-    rep = subprocess.run([sys.executable, "-m", "uloc", "report", "data_name=sim", f"hydra.run.dir={tmp_path / 'rep'}"],
-                         cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    rep = run_cli(["report", "data_name=sim", f"hydra.run.dir={tmp_path / 'rep'}"], tmp_path)
     assert rep.returncode == 0, rep.stderr[-2000:]
     assert "gru (slamprior, both) [seeds 0,1]" in (tmp_path / "rep" / "report.md").read_text()
-    agg = subprocess.run([sys.executable, "-m", "uloc", "aggregate", "data_name=sim", "seeds=[0,1,2]",
-                          f"hydra.run.dir={tmp_path / 'agg'}"], cwd=tmp_path, env=env, capture_output=True,
-                         text=True, timeout=300)
+    agg = run_cli(["aggregate", "data_name=sim", "seeds=[0,1,2]", f"hydra.run.dir={tmp_path / 'agg'}"], tmp_path)
     assert agg.returncode == 0 and "MISSING seeds 2" in agg.stdout
 
     # the notebook runs headless on this store

@@ -5,13 +5,11 @@ from __future__ import annotations
 import json
 import os
 import pickle
-import subprocess
-import sys
 
 import mlflow
 import pytest
 import torch
-from conftest import TINY_SIM, compose_cfg
+from conftest import TINY_SIM, compose_cfg, run_cli
 
 from uloc.checkpoint import load_checkpoint
 from uloc.errors import ULocError
@@ -72,9 +70,7 @@ def test_checkpoint_with_untrusted_target_is_refused(tmp_path):
 
 
 def _cli(args, cwd):
-    env = {k: v for k, v in os.environ.items() if k != "ULOC_DEBUG"}
-    return subprocess.run([sys.executable, "-m", "uloc", "fit", *args], cwd=cwd, env=env,
-                          capture_output=True, text=True, timeout=600)
+    return run_cli(["fit", *args], cwd, timeout=600)
 
 
 RESUME = ["model=gru", *[o for o in TINY_SIM if not o.startswith("trainer.max_epochs")],

@@ -4,13 +4,11 @@ SLURM launcher config, the thread budget."""
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
 
 import mlflow
 import pandas as pd
 import pytest
-from conftest import TINY_SIM, compose_cfg
+from conftest import TINY_SIM, compose_cfg, run_cli
 
 from uloc.data.base import EpochShuffleSampler, ShardSampler
 from uloc.errors import ULocError
@@ -18,9 +16,7 @@ from uloc.tasks import common
 
 
 def _uloc(tmp_path, *args, timeout=600):
-    env = {k: v for k, v in os.environ.items() if k not in ("ULOC_DEBUG", "ULOC_NUM_THREADS")}
-    return subprocess.run([sys.executable, "-m", "uloc", *args], cwd=tmp_path, env=env,
-                          capture_output=True, text=True, timeout=timeout)
+    return run_cli(list(args), tmp_path, timeout=timeout, unset=("ULOC_DEBUG", "ULOC_NUM_THREADS"))
 
 
 @pytest.mark.parametrize("n,world", [(10, 2), (11, 2), (7, 3), (1, 2)])
