@@ -392,6 +392,7 @@ def test_baseline_go_with_a_learned_prior_is_tagged_and_checked(tmp_path, gru_fi
     pd.read_csv(learned).iloc[:-5].to_csv(short, index=False)
     bad = {"its windows differ": [f"learned={short}"],
            "needs go.sigma_learned": [f"learned={learned}", "go.sigma_learned=null"],
+           "go.learned_smooth=-1: a number of steps": [f"learned={learned}", "go.learned_smooth=-1"],
            "not found": [f"learned={tmp_path / 'nope.csv'}"]}
     for message, overrides in bad.items():
         with pytest.raises(ULocError, match=message):

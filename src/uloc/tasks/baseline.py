@@ -112,6 +112,8 @@ def baseline(cfg):
     go_cfg = GOConfig(**{f.name: cfg.go[f.name] for f in fields(GOConfig) if f.name in cfg.go})
     if method == "go" and go_cfg.init_gaps not in ("hold", "interpolate"):
         raise ULocError(f"go.init_gaps={go_cfg.init_gaps}: choose hold or interpolate")
+    if go_cfg.learned_smooth is not None and (not isinstance(go_cfg.learned_smooth, int) or go_cfg.learned_smooth < 0):
+        raise ULocError(f"go.learned_smooth={go_cfg.learned_smooth}: a number of steps >= 0, or null")
     if method == "go" and go_cfg.map_start is not None and go_cfg.outlier_gate is None:
         raise ULocError("go.map_start needs go.outlier_gate (its gated cost compares the starts): set a gate "
                         "or go.map_start=null")
