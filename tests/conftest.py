@@ -1,8 +1,11 @@
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 import subprocess
 import sys
+import traceback
 from pathlib import Path
 
 import pytest
@@ -12,6 +15,15 @@ from hydra.core.global_hydra import GlobalHydra
 from uloc.data.sim import write_sim_dataset
 
 REPO = Path(__file__).resolve().parents[1]
+
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # ``nox -s test`` runs one pytest worker per core (pytest-xdist): one torch thread each, in
+    # this process and in the ``python -m uloc`` processes it starts (ULOC_NUM_THREADS), instead of
+    # every worker using every core
+    import torch
+
+    os.environ.setdefault("ULOC_NUM_THREADS", "1")
+    torch.set_num_threads(1)
 
 
 def real_data_root() -> Path | None:
@@ -58,6 +70,40 @@ def run_cli(args, cwd, env_extra=None, timeout=300, unset=("ULOC_DEBUG",)):
     env.update(env_extra or {})
     return subprocess.run([sys.executable, "-m", "uloc", *args], cwd=cwd, env=env,
                           capture_output=True, text=True, timeout=timeout)
+
+
+def run_cli_here(args, cwd, env_extra=None, unset=("ULOC_DEBUG",)):
+    """``python -m uloc <args>`` run by ``uloc.cli.main`` in this process, with ``run_cli``'s
+    environment rules and result type: the exit code and the text printed to stdout/stderr (an
+    exception the CLI lets through is printed as its traceback, exit code 1). For the bad-input
+    corpus, which only needs the CLI's own handling of each case: a new interpreter spends ~10 s
+    importing torch, Lightning and MLflow before it gets there (test_fit runs the same paths as
+    real processes)."""
+    from uloc import cli
+
+    saved_env, saved_argv, saved_cwd = dict(os.environ), list(sys.argv), os.getcwd()
+    out, err = io.StringIO(), io.StringIO()
+    code = 0
+    try:
+        for key in unset:
+            os.environ.pop(key, None)
+        os.environ.update(env_extra or {})
+        os.chdir(cwd)
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                cli.main([str(a) for a in args])
+            except SystemExit as exc:
+                code = exc.code if isinstance(exc.code, int) else int(exc.code is not None)
+            except Exception:
+                traceback.print_exc()
+                code = 1
+    finally:
+        os.environ.clear()
+        os.environ.update(saved_env)
+        sys.argv = saved_argv
+        os.chdir(saved_cwd)
+        GlobalHydra.instance().clear()
+    return subprocess.CompletedProcess(list(args), code, out.getvalue(), err.getvalue())
 
 
 def compose_cfg(tmp_path: Path, overrides: list[str], config_name: str = "fit"):

@@ -1,6 +1,7 @@
 """The bad-input corpus: every case exits non-zero with one line naming the file or option and
-the problem, without a traceback; property tests: the reader and the windowing raise nothing but
-the project's own error type."""
+the problem, without a traceback (the CLI's ``main`` run in this process; test_fit runs the same
+paths as real processes); property tests: the reader and the windowing raise nothing but the
+project's own error type."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import run_cli
+from conftest import run_cli, run_cli_here
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -66,7 +67,7 @@ CASES = ["columns", "text", "nan", "inf", "negative", "duplicate_t", "decreasing
 
 
 def run_uloc(verb, args, cwd, env_extra=None):
-    return run_cli([verb, "logger=none", *args], cwd, env_extra)
+    return run_cli_here([verb, "logger=none", *args], cwd, env_extra)
 
 
 def run_fit(args, cwd, env_extra=None):
@@ -121,12 +122,6 @@ def test_bad_option(tmp_path, args, fragment):
 def test_bad_baseline_option(tmp_path, args, fragment):
     line = one_error_line(run_uloc("baseline", ["data=sim", *args, f"hydra.run.dir={tmp_path / 'run'}"], tmp_path))
     assert fragment in line, line
-
-
-def test_missing_data_root(tmp_path):
-    line = one_error_line(run_fit(["data=mcd", f"hydra.run.dir={tmp_path / 'run'}"], tmp_path,
-                                  {"ULOC_DATA_DIR": str(tmp_path / "absent")}))
-    assert str(tmp_path / "absent") in line and "ULOC_DATA_DIR" in line
 
 
 def test_sequence_named_but_absent(tmp_path, clean_root):

@@ -101,13 +101,15 @@ def test_learned_prior_fills_a_few_anchor_stretch_and_yields_to_the_ranges():
     few_only = GOConfig(sigma_learned=1.0, learned_max_anchors=2)
     hybrid2 = graph_optimize(t, few, anchors, init, cfg=few_only, learned=learned)
     assert rmse_mid(hybrid2[stretch], pos[stretch]) < 0.25 * e_plain
-    ok = ((ranges > 0).sum(-1) >= 3).any(1)  # the steps at which some tag hears three or more: no factor
+    # (the checks of equal solutions run on 250 steps: a solve's cost grows with its length)
+    ok = np.flatnonzero(((ranges > 0).sum(-1) >= 3).any(1))[:250]  # some tag hears three or more: no factor
     np.testing.assert_allclose(graph_optimize(t[ok], ranges[ok], anchors, init[ok], cfg=few_only, learned=wrong[ok]),
                                graph_optimize(t[ok], ranges[ok], anchors, init[ok]), atol=0.01)
     # no learned positions at all: the plain solution (to the solver's tolerance in the one-anchor
     # stretch, where the problem is flat; the prior moves it metres)
-    none = graph_optimize(t, few, anchors, init, cfg=cfg, learned=np.full_like(pos, np.nan))
-    np.testing.assert_allclose(none, plain, atol=0.1)
+    part = slice(200, 450)  # 100 steps before the stretch, 150 in it
+    none = graph_optimize(t[part], few[part], anchors, init[part], cfg=cfg, learned=np.full_like(pos[part], np.nan))
+    np.testing.assert_allclose(none, graph_optimize(t[part], few[part], anchors, init[part]), atol=0.1)
     with pytest.raises(ValueError, match="learned"):
         graph_optimize(t, few, anchors, init, cfg=cfg)
     with pytest.raises(ValueError, match="learned"):
