@@ -115,6 +115,7 @@ def test_cli_bad_override_one_line(tmp_path):
     res = run_cli(["fit", "data=sim", "trainer.max_epochs=lots"], tmp_path)
     line = _error_line(res)
     assert "max_epochs" in line or "lots" in line
+    assert not (tmp_path / "mlflow.db").exists()  # refused before the (default) store is created
     res = run_cli(["fit", "data.nonsense=1"], tmp_path)
     assert "nonsense" in _error_line(res)
 

@@ -153,6 +153,8 @@ def run_tags(cfg: DictConfig, dm: UWBDataModule, model_name: str) -> dict[str, s
 
 
 def build_loggers(cfg: DictConfig, tags: dict[str, str], run_id: str | None = None) -> list:
+    if cfg.get("trainer") is not None:  # a bad trainer option fails before the store is created
+        check_types(cfg.trainer, "trainer")
     loggers = []
     for name, lcfg in (cfg.get("logger") or {}).items():
         if lcfg is None or "_target_" not in lcfg:
