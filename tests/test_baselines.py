@@ -382,10 +382,13 @@ def test_baseline_go_with_a_learned_prior_is_tagged_and_checked(tmp_path, gru_fi
     learned = gru_fit / "predictions.csv"
     cfg = compose_cfg(tmp_path / "hybrid", ["method=go", *data, f"learned={learned}", "seed=3"], "baseline")
     metrics, _ = baseline(cfg)
-    plain, _ = baseline(compose_cfg(tmp_path / "plain", ["method=go", *data], "baseline"))
+    # the other two runs without the map start: on sim_test_1, off the tiny training map, it
+    # re-solves the window once per anchor (~3/4 of a run's time), and the hybrid run has it
+    fast = ["method=go", *data, "go.map_start=null"]
+    plain, _ = baseline(compose_cfg(tmp_path / "plain", fast, "baseline"))
     assert np.isfinite(metrics["test/rmse"]) and metrics["test/rmse"] != plain["test/rmse"]
-    baseline(compose_cfg(tmp_path / "power", ["method=go", *data, f"learned={learned}", "seed=3",
-                                              "ranging.model=power"], "baseline"))
+    baseline(compose_cfg(tmp_path / "power", [*fast, f"learned={learned}", "seed=3", "ranging.model=power"],
+                         "baseline"))
     client = mlflow.MlflowClient(os.environ["MLFLOW_TRACKING_URI"])
     runs = client.search_runs([e.experiment_id for e in client.search_experiments()], "tags.task = 'baseline'")
     assert {(r.data.tags["model"], r.data.tags["seed"]) for r in runs} == {("go+gru", "3"), ("go", "0"),
