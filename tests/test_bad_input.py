@@ -118,6 +118,8 @@ def test_bad_option(tmp_path, args, fragment):
     (["method=kalman"], "method=kalman: choose from go, multilateration"),
     (["go.outlier_gate=null"], "go.map_start needs go.outlier_gate"),
     (["go.init_gaps=spline"], "go.init_gaps=spline: choose hold or interpolate"),
+    (["n_jobs=0"], "n_jobs=0: the number of processes for the test sequences"),
+    (["n_jobs=two"], "n_jobs=two: the number of processes"),
 ])
 def test_bad_baseline_option(tmp_path, args, fragment):
     line = one_error_line(run_uloc("baseline", ["data=sim", *args, f"hydra.run.dir={tmp_path / 'run'}"], tmp_path))

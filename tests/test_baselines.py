@@ -322,6 +322,48 @@ def test_baseline_with_the_power_range_model_is_tagged_and_checked(tmp_path, cap
         baseline(compose_cfg(tmp_path / "bad", [*data, "ranging.model=nlos"], "baseline"))
 
 
+@pytest.mark.slow
+def test_baseline_solves_the_sequences_in_parallel_with_the_same_estimates(tmp_path, capsys):
+    from uloc.tasks.baseline import baseline
+
+    data = ["data=sim", "data.n_train=2", "data.train_rows=400", "data.test_rows=300", "method=go",
+            "go.map_start=null", "logger=none"]
+    one, out1 = baseline(compose_cfg(tmp_path / "one", [*data, "n_jobs=1"], "baseline"))
+    two, out2 = baseline(compose_cfg(tmp_path / "two", [*data, "n_jobs=2"], "baseline"))
+    assert "for 600 steps (2 processes)" in capsys.readouterr().out
+    np.testing.assert_array_equal(out1["predictions"]["pred"], out2["predictions"]["pred"])
+    assert one["test/rmse"] == two["test/rmse"]
+
+
+def test_a_failed_worker_pool_falls_back_to_this_process(monkeypatch, caplog):
+    """A pool whose workers die (memory, a main module they cannot import) loses no sequence."""
+    from concurrent.futures.process import BrokenProcessPool
+
+    from uloc.baselines import estimate as est
+
+    class DeadPool:
+        def __init__(self, *args, **kwargs):
+            pass
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+        def submit(self, *args, **kwargs):
+            raise BrokenProcessPool("worker died")
+
+    _, anchors, t, pos, ranges = simulate(rows=60, seed=2)
+    jobs = {name: (("multilateration", t, ranges, anchors, None, None, None, name), {}) for name in ("a", "b")}
+    want = est.estimate_all(jobs, 1)
+    monkeypatch.setattr(est, "ProcessPoolExecutor", DeadPool)
+    with caplog.at_level("WARNING", logger="uloc"):
+        got = est.estimate_all(jobs, 2)
+    assert list(got) == ["a", "b"] and all(np.array_equal(got[k], want[k]) for k in want)
+    assert "solving 2 sequence(s) in this process" in caplog.text
+
+
 def _uloc_ok(cwd, *args):
     res = run_cli(list(args), cwd, timeout=600)
     assert res.returncode == 0, res.stderr[-3000:]

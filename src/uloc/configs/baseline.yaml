@@ -10,6 +10,9 @@ seed: 0
 experiment_name: uloc
 method: go            # go (graph optimization) | multilateration (per step)
 anchors: surveyed     # surveyed (site.yaml, frame G) | calibrated (from the training labels)
+# method=go: processes that solve the test sequences in parallel (the same estimates as one; null: one per core,
+# or ULOC_NUM_THREADS / the joblib launcher's share / SLURM's CPUs; 1: in this process)
+n_jobs: null
 # anchors=calibrated: robust fit of each anchor's position and ranging model d = scale*|p - a| + offset
 calibration:
   fit_scale: true     # false: scale fixed to 1 (fewer degenerate fits when an anchor is seen from one side)

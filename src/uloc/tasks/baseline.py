@@ -17,15 +17,15 @@ with, a range-error model fitted on the training sequences' power readings
 from __future__ import annotations
 
 import logging
+import os
 import time
 from dataclasses import fields, replace
 
 import numpy as np
-from tqdm import tqdm
 
 from uloc.baselines.calibration import calibrate_anchors
-from uloc.baselines.geometry import interpolate_gaps, multilaterate
-from uloc.baselines.go import GOConfig, GroundMap, graph_optimize
+from uloc.baselines.estimate import estimate_all
+from uloc.baselines.go import GOConfig, GroundMap
 from uloc.baselines.ranging import RangeModel, fit_range_model
 from uloc.errors import ULocError
 from uloc.tasks import common
@@ -36,39 +36,17 @@ ANCHORS = ("surveyed", "calibrated")
 RANGING = (None, "power")
 
 
-def _start(seq_t, ranges, anchors, scale, offset, go_cfg):
-    """GO's start (T, tags, 3): per-step multilateration, its gaps filled by ``go.init_gaps``
-    (go_cfg None: held, the multilateration baseline)."""
-    solved = [multilaterate(ranges[:, k], anchors, scale, offset) for k in range(ranges.shape[1])]
-    if go_cfg is not None and go_cfg.init_gaps == "interpolate":
-        return np.stack([interpolate_gaps(seq_t, p, ok) for p, ok in solved], axis=1)
-    return np.stack([p for p, _ in solved], axis=1)
-
-
-def _estimate(method, seq_t, ranges, anchors, scale, offset, go_cfg, desc, ground=None, learned=None,
-              rel_sigma=None):
-    """Tag positions (T, tags, 3) in the anchors' frame."""
-    init = _start(seq_t, ranges, anchors, scale, offset, go_cfg if method == "go" else None)
-    if method == "multilateration":
-        return init
-    alternatives = None
-    if go_cfg.map_start is not None:  # the starts without each anchor heard (GOConfig.map_start)
-        alternatives = []
-        for a in np.flatnonzero((ranges > 0).any(axis=(0, 1))):
-            without = ranges.copy()
-            without[..., a] = 0.0
-            alternatives.append(_start(seq_t, without, anchors, scale, offset, go_cfg))
-    bar = tqdm(total=None, desc=desc, unit="window", leave=False)
-
-    def progress(i, n):
-        bar.total = n
-        bar.update(1)
-
-    try:
-        return graph_optimize(seq_t, ranges, anchors, init, scale, offset, go_cfg, progress, ground, alternatives,
-                              learned, rel_sigma)
-    finally:
-        bar.close()
+def _n_jobs(value) -> int:
+    """The processes that solve the test sequences: ``n_jobs`` (an integer >= 1), or for null this
+    job's thread budget (ULOC_NUM_THREADS, its share under the joblib launcher, SLURM's CPUs),
+    else every core."""
+    if value is None:
+        budget, _ = common.thread_budget()
+        return budget or os.cpu_count() or 1
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ULocError(f"n_jobs={value}: the number of processes for the test sequences, an integer >= 1, "
+                        "or null (one per core)")
+    return value
 
 
 def _power(seq, dm, path_hint: str):
@@ -117,6 +95,7 @@ def baseline(cfg):
     if method == "go" and go_cfg.map_start is not None and go_cfg.outlier_gate is None:
         raise ULocError("go.map_start needs go.outlier_gate (its gated cost compares the starts): set a gate "
                         "or go.map_start=null")
+    n_jobs = _n_jobs(cfg.get("n_jobs"))
     learned_path = cfg.get("learned")
     if learned_path is None:  # go.sigma_learned has a default; the prior acts only with learned=
         go_cfg = replace(go_cfg, sigma_learned=None)
@@ -185,18 +164,23 @@ def baseline(cfg):
         if which == "surveyed":  # into the anchors' frame
             learned_rows = dm.label_to_g(site)(learned_rows)
     pred = np.zeros((len(split.t), dm.num_tags * 3))
-    t0 = time.perf_counter()
+    jobs = {}
     for i, name in enumerate(split.names):
         seq = seqs[name]
-        rows = split.row_seq == i
         ranges, rel_sigma = seq.ranges[:, list(dm.tag_index)], None
         if model is not None:  # sigmas relative to ranging.sigma_typical
             ranges, rel_sigma = model.apply(ranges, _power(seq, dm, "test data"))
-        est = _estimate(method, seq.t, ranges, anchors, scale, offset, go_cfg, name,
-                        ground, None if learned_rows is None else learned_rows[rows], rel_sigma)
-        pred[rows] = to_label(est).reshape(len(seq), -1)
+        learned = None if learned_rows is None else learned_rows[split.row_seq == i]
+        jobs[name] = ((method, seq.t, ranges, anchors, scale, offset, go_cfg, name),
+                      {"ground": ground, "learned": learned, "rel_sigma": rel_sigma})
+    procs = min(n_jobs, len(jobs)) if method == "go" else 1  # multilateration: seconds, not worth a process
+    t0 = time.perf_counter()
+    estimates = estimate_all(jobs, procs)
     elapsed = time.perf_counter() - t0
-    print(f"[uloc] {method} ({which} anchors): {elapsed:.1f} s for {len(split.t):,} steps", flush=True)
+    for i, name in enumerate(split.names):
+        pred[split.row_seq == i] = to_label(estimates[name]).reshape(len(seqs[name]), -1)
+    print(f"[uloc] {method} ({which} anchors): {elapsed:.1f} s for {len(split.t):,} steps"
+          + (f" ({procs} processes)" if procs > 1 else ""), flush=True)
 
     predictions = {"seq": split.seq_ids, "end": ends, "pred": pred[ends], "target": split.y[ends]}
     name = method if ranging is None else f"{method}_{ranging}"  # e.g. go_power
