@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import json
 import os
+import signal
+import sys
+from pathlib import Path
 
 import mlflow
 import numpy as np
@@ -333,6 +336,49 @@ def test_baseline_solves_the_sequences_in_parallel_with_the_same_estimates(tmp_p
     assert "for 600 steps (2 processes)" in capsys.readouterr().out
     np.testing.assert_array_equal(out1["predictions"]["pred"], out2["predictions"]["pred"])
     assert one["test/rmse"] == two["test/rmse"]
+
+
+def _group(pgid: int) -> list[int]:
+    """The live processes of a process group (Linux /proc; zombies excluded)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[2]) == pgid and fields[0] != "Z":
+            out.append(int(stat.parent.name))
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG and /proc: Linux")
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_stopping_a_parallel_baseline_stops_its_workers(tmp_path, sig):
+    """Ctrl-C (the parent stops its workers) or SIGTERM (they end with it) leaves no solver running."""
+    import subprocess
+    import time
+
+    env = {k: v for k, v in os.environ.items() if k != "ULOC_NUM_THREADS"}
+    proc = subprocess.Popen([sys.executable, "-m", "uloc", "baseline", "data=sim", "data.test_rows=3000",
+                             "method=go", "n_jobs=2", "logger=none", "hydra.run.dir=run"], cwd=tmp_path, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        deadline = time.monotonic() + 240
+        while len(_group(proc.pid)) < 3 and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.5)  # the parent, and its two workers once the sequences are submitted
+        assert proc.poll() is None and len(_group(proc.pid)) >= 3, "the workers never started"
+        time.sleep(2)
+        proc.send_signal(sig)
+        assert proc.wait(timeout=60) != 0
+        deadline = time.monotonic() + 30
+        while _group(proc.pid) and time.monotonic() < deadline:
+            time.sleep(0.5)
+        assert not _group(proc.pid), "worker processes outlived the run"
+    finally:
+        if _group(proc.pid):
+            os.killpg(proc.pid, signal.SIGKILL)
 
 
 def test_a_failed_worker_pool_falls_back_to_this_process(monkeypatch, caplog):

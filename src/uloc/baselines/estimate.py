@@ -8,8 +8,10 @@ imports no torch: a spawned worker loads numpy, scipy and this package's geometr
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import multiprocessing
+import signal
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
@@ -63,6 +65,25 @@ def _timed(args: tuple, kwargs: dict) -> tuple[np.ndarray, float]:
     return estimate(*args, **kwargs), time.perf_counter() - t0
 
 
+def _worker_init() -> None:
+    """A worker leaves Ctrl-C to its parent, which stops it, and ends with its parent (Linux
+    PR_SET_PDEATHSIG), so that a parent killed by SIGTERM or SIGKILL leaves no solver running."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # 1: PR_SET_PDEATHSIG
+    except (OSError, AttributeError, TypeError):  # not Linux: no such call
+        pass
+
+
+def _stop(pool: ProcessPoolExecutor) -> None:
+    """Cancel what has not started and end the running workers now, instead of letting
+    ``shutdown`` wait for their sequences (minutes)."""
+    procs = list((getattr(pool, "_processes", None) or {}).values())  # no public API before 3.14
+    pool.shutdown(wait=False, cancel_futures=True)  # (this drops the pool's list of processes)
+    for proc in procs:
+        proc.terminate()
+
+
 def estimate_all(jobs: dict[str, tuple[tuple, dict]], n_jobs: int) -> dict[str, np.ndarray]:
     """``estimate(*args, **kwargs)`` for each named job (a sequence), in ``n_jobs`` spawned worker
     processes (1, or a single job: in this process, with a bar over each sequence's windows; more:
@@ -73,15 +94,22 @@ def estimate_all(jobs: dict[str, tuple[tuple, dict]], n_jobs: int) -> dict[str, 
     out = {}
     try:
         # spawn, not fork: the parent has torch (and its thread pools) loaded, which fork does not copy safely
-        with ProcessPoolExecutor(n_jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures = {pool.submit(_timed, args, {**kwargs, "bar": False}): name
-                       for name, (args, kwargs) in jobs.items()}
-            with tqdm(total=len(futures), desc=f"sequences ({n_jobs} processes)", unit="seq", leave=False) as bar:
-                for future in as_completed(futures):
-                    name = futures[future]
-                    out[name], seconds = future.result()
-                    bar.update(1)
-                    tqdm.write(f"[uloc] {name}: {seconds:.1f} s")
+        with ProcessPoolExecutor(n_jobs, mp_context=multiprocessing.get_context("spawn"),
+                                 initializer=_worker_init) as pool:
+            try:
+                futures = {pool.submit(_timed, args, {**kwargs, "bar": False}): name
+                           for name, (args, kwargs) in jobs.items()}
+                with tqdm(total=len(futures), desc=f"sequences ({n_jobs} processes)", unit="seq",
+                          leave=False) as bar:
+                    for future in as_completed(futures):
+                        name = futures[future]
+                        out[name], seconds = future.result()
+                        bar.update(1)
+                        tqdm.write(f"[uloc] {name}: {seconds:.1f} s")
+            except BaseException as exc:  # Ctrl-C, an error in a sequence: stop the others now
+                if not isinstance(exc, BrokenProcessPool):
+                    _stop(pool)
+                raise
     except BrokenProcessPool as exc:  # a worker died (memory, or a main module it cannot import)
         left = [name for name in jobs if name not in out]
         log.warning("baseline: the worker processes failed (%s); solving %d sequence(s) in this process",
