@@ -165,20 +165,21 @@ def baseline(cfg):
             learned_rows = dm.label_to_g(site)(learned_rows)
     pred = np.zeros((len(split.t), dm.num_tags * 3))
     jobs = {}
-    for i, name in enumerate(split.names):
+    rows = {name: split.row_seq == i for i, name in enumerate(split.names)}  # each sequence's rows
+    for name in split.names:
         seq = seqs[name]
         ranges, rel_sigma = seq.ranges[:, list(dm.tag_index)], None
         if model is not None:  # sigmas relative to ranging.sigma_typical
             ranges, rel_sigma = model.apply(ranges, _power(seq, dm, "test data"))
-        learned = None if learned_rows is None else learned_rows[split.row_seq == i]
+        learned = None if learned_rows is None else learned_rows[rows[name]]
         jobs[name] = ((method, seq.t, ranges, anchors, scale, offset, go_cfg, name),
                       {"ground": ground, "learned": learned, "rel_sigma": rel_sigma})
     procs = min(n_jobs, len(jobs)) if method == "go" else 1  # multilateration: seconds, not worth a process
     t0 = time.perf_counter()
     estimates = estimate_all(jobs, procs)
     elapsed = time.perf_counter() - t0
-    for i, name in enumerate(split.names):
-        pred[split.row_seq == i] = to_label(estimates[name]).reshape(len(seqs[name]), -1)
+    for name in split.names:
+        pred[rows[name]] = to_label(estimates[name]).reshape(len(seqs[name]), -1)
     print(f"[uloc] {method} ({which} anchors): {elapsed:.1f} s for {len(split.t):,} steps"
           + (f" ({procs} processes)" if procs > 1 else ""), flush=True)
 
