@@ -54,6 +54,37 @@ def test_thread_budget(monkeypatch):
     assert common.thread_budget() == (6, "SLURM_CPUS_PER_TASK")
 
 
+def _blas_threads() -> set[int]:
+    import threadpoolctl
+
+    return {p["num_threads"] for p in threadpoolctl.threadpool_info() if p["user_api"] == "blas"}
+
+
+def test_thread_budget_caps_blas_as_well_as_torch(monkeypatch):
+    """set_threads: numpy/scipy's BLAS (GO's solver runs there) gets the budget too, and GO's
+    spawned workers run one BLAS thread each."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    import threadpoolctl
+    import torch
+
+    from uloc.baselines.estimate import _worker_init
+
+    monkeypatch.setenv("ULOC_NUM_THREADS", "1")
+    before = torch.get_num_threads()
+    try:
+        with threadpoolctl.threadpool_limits(2):  # restored on exit
+            assert _blas_threads() == {2}
+            common.set_threads()
+            assert _blas_threads() == {1} and torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
+    with threadpoolctl.threadpool_limits(2), ProcessPoolExecutor(
+            1, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init) as pool:
+        assert pool.submit(_blas_threads).result(timeout=120) == {1}
+
+
 def test_slurm_launcher_config_composes(tmp_path):
     from hydra import compose, initialize_config_module
 

@@ -17,6 +17,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 
 import numpy as np
+import threadpoolctl
 from tqdm import tqdm
 
 from uloc.baselines.geometry import interpolate_gaps, multilaterate
@@ -67,7 +68,10 @@ def _timed(args: tuple, kwargs: dict) -> tuple[np.ndarray, float]:
 
 def _worker_init() -> None:
     """A worker leaves Ctrl-C to its parent, which stops it, and ends with its parent (Linux
-    PR_SET_PDEATHSIG), so that a parent killed by SIGTERM or SIGKILL leaves no solver running."""
+    PR_SET_PDEATHSIG), so that a parent killed by SIGTERM or SIGKILL leaves no solver running.
+    It runs its BLAS on one thread: the workers are the parallelism (one per core of the budget),
+    and OpenBLAS's own threads would double each worker's load for no gain."""
+    threadpoolctl.threadpool_limits(1)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # 1: PR_SET_PDEATHSIG

@@ -13,6 +13,7 @@ import hydra
 import lightning as L
 import numpy as np
 import pandas as pd
+import threadpoolctl
 import torch
 from lightning.pytorch.loggers import MLFlowLogger
 from omegaconf import DictConfig, OmegaConf
@@ -581,8 +582,11 @@ def thread_budget() -> tuple[int | None, str]:
 
 
 def set_threads() -> None:
-    """Apply :func:`thread_budget`, so parallel jobs do not oversubscribe the cores."""
+    """Apply :func:`thread_budget` to torch and to numpy/scipy's BLAS and OpenMP pools
+    (threadpoolctl), so parallel jobs do not oversubscribe the cores: GO's solver, for one, runs
+    in scipy, whose OpenBLAS otherwise starts a busy thread per core in every job."""
     n, why = thread_budget()
     if n is not None:
         torch.set_num_threads(n)
+        threadpoolctl.threadpool_limits(n)
     log.info("torch threads: %d (%s)", torch.get_num_threads(), why)
