@@ -16,7 +16,13 @@ from conftest import compose_cfg, run_cli
 
 from uloc.baselines.calibration import calibrate_anchors
 from uloc.baselines.geometry import multilaterate
-from uloc.baselines.go import GOConfig, GroundMap, graph_optimize, smooth_learned
+from uloc.baselines.go import (
+    GOConfig,
+    GroundMap,
+    graph_optimize,
+    learned_sigma_from_head,
+    smooth_learned,
+)
 from uloc.baselines.ranging import fit_range_model
 from uloc.data.sim import SimConfig, sim_anchors, sim_sequence
 
@@ -146,6 +152,47 @@ def test_smoothed_learned_prior_drops_a_jumpy_learners_jumps():
     med = graph_optimize(t, few, anchors, init, cfg=GOConfig(sigma_learned=1.0, learned_smooth=10), learned=learned)
     e_raw, e_med = rmse_mid(raw[stretch], pos[stretch]), rmse_mid(med[stretch], pos[stretch])
     assert e_med < 0.75 * e_raw, (e_med, e_raw)  # 1.53 m -> 1.05 m
+
+
+def test_learned_prior_weakened_where_the_head_is_unsure():
+    # the sigma per step and tag: sigma_learned x max(1, head / ref), the head the root of the
+    # summed variances; no estimate (NaN): sigma_learned
+    cfg = GOConfig(sigma_learned=0.1, learned_sigma_ref=2.0)
+    std = np.array([[[0.5, 0.5, 0.1], [3.0, 4.0, 0.0]], [[np.nan] * 3, [12.0, 0.0, 16.0]]])
+    np.testing.assert_allclose(learned_sigma_from_head(std, cfg), [[0.1, 0.25], [0.1, 1.0]])
+    steep = GOConfig(sigma_learned=0.1, learned_sigma_ref=2.0, learned_sigma_power=3.0)
+    np.testing.assert_allclose(learned_sigma_from_head(std, steep), [[0.1, 0.1 * 2.5**3], [0.1, 100.0]])
+    with pytest.raises(ValueError, match="learned_sigma_ref"):
+        learned_sigma_from_head(std, GOConfig(sigma_learned=0.1))
+    # in an outage a learner 20 m off at 40 % of its steps drags GO; if its head says so there
+    # (sigma 20 m against 0.5 m) the prior at those steps is weak and GO keeps to the good ones
+    _, anchors, t, pos, ranges = simulate(rows=800, seed=4)
+    few = few_anchor_stretch(ranges, 300, 500, np.array([], int))
+    init = np.stack([multilaterate(few[:, k], anchors)[0] for k in range(2)], 1)
+    rng = np.random.default_rng(0)
+    learned = pos + rng.normal(0.0, 0.5, pos.shape)
+    wrong = rng.random(len(pos)) < 0.4
+    learned[wrong] += np.array([20.0, 0.0, 0.0])
+    learned[:20] = np.nan
+    std = np.full(pos.shape, 0.5 / np.sqrt(3))
+    std[wrong] = 20.0 / np.sqrt(3)
+    cfg = GOConfig(sigma_learned=1.0, learned_sigma_ref=0.5)
+    stretch = slice(300, 500)
+    raw = graph_optimize(t, few, anchors, init, cfg=cfg, learned=learned)
+    head = graph_optimize(t, few, anchors, init, cfg=cfg, learned=learned,
+                          learned_sigma=learned_sigma_from_head(std, cfg))
+    e_raw, e_head = rmse_mid(raw[stretch], pos[stretch]), rmse_mid(head[stretch], pos[stretch])
+    assert e_head < 0.7 * e_raw, (e_head, e_raw)  # 1.53 m -> 0.94 m
+    # a head that is sure everywhere (sigma_learned at every step): the plain prior's solution
+    part = slice(250, 400)
+    sure = np.full(pos.shape[:2], cfg.sigma_learned)[part]
+    np.testing.assert_allclose(
+        graph_optimize(t[part], few[part], anchors, init[part], cfg=cfg, learned=learned[part], learned_sigma=sure),
+        graph_optimize(t[part], few[part], anchors, init[part], cfg=cfg, learned=learned[part]), atol=1e-9)
+    with pytest.raises(ValueError, match="learned_sigma"):
+        graph_optimize(t[part], few[part], anchors, init[part], cfg=cfg, learned=learned[part], learned_sigma=sure[:5])
+    with pytest.raises(ValueError, match="learned_sigma"):
+        graph_optimize(t[part], few[part], anchors, init[part], cfg=cfg, learned=learned[part], learned_sigma=-sure)
 
 
 def test_ground_map_is_the_nearest_training_height_on_the_map_only():
@@ -475,8 +522,14 @@ def test_baseline_go_with_a_learned_prior_is_tagged_and_checked(tmp_path, gru_fi
     fast = ["method=go", *data, "go.map_start=null"]
     plain, _ = baseline(compose_cfg(tmp_path / "plain", fast, "baseline"))
     assert np.isfinite(metrics["test/rmse"]) and metrics["test/rmse"] != plain["test/rmse"]
-    baseline(compose_cfg(tmp_path / "power", [*fast, f"learned={learned}", "seed=3", "ranging.model=power"],
-                         "baseline"))
+    # (with the head's sigma read from std columns: a ref so large that the prior is unchanged)
+    with_std = tmp_path / "with_std.csv"
+    frame = pd.read_csv(learned)
+    for c in [c for c in frame.columns if c.startswith("pred_pt")]:
+        frame["std_" + c[len("pred_"):]] = 1.0
+    frame.to_csv(with_std, index=False)
+    baseline(compose_cfg(tmp_path / "power", [*fast, f"learned={with_std}", "seed=3", "ranging.model=power",
+                                              "go.learned_sigma_ref=1e9", "learned_name=gru"], "baseline"))
     client = mlflow.MlflowClient(os.environ["MLFLOW_TRACKING_URI"])
     runs = client.search_runs([e.experiment_id for e in client.search_experiments()], "tags.task = 'baseline'")
     assert {(r.data.tags["model"], r.data.tags["seed"]) for r in runs} == {("go+gru", "3"), ("go", "0"),
@@ -486,6 +539,11 @@ def test_baseline_go_with_a_learned_prior_is_tagged_and_checked(tmp_path, gru_fi
     bad = {"its windows differ": [f"learned={short}"],
            "needs go.sigma_learned": [f"learned={learned}", "go.sigma_learned=null"],
            "go.learned_smooth=-1: a number of steps": [f"learned={learned}", "go.learned_smooth=-1"],
+           "needs the learner's std columns": [f"learned={learned}", "go.learned_sigma_ref=1"],
+           "go.learned_sigma_ref=0: a head sigma": [f"learned={with_std}", "go.learned_sigma_ref=0"],
+           "learned_sigma_ref weighs the learned prior": ["go.learned_sigma_ref=1"],
+           "go.learned_sigma_power=0: a number": [f"learned={with_std}", "go.learned_sigma_ref=1",
+                                                  "go.learned_sigma_power=0"],
            "not found": [f"learned={tmp_path / 'nope.csv'}"]}
     for message, overrides in bad.items():
         with pytest.raises(ULocError, match=message):

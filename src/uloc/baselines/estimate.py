@@ -36,7 +36,7 @@ def start(seq_t, ranges, anchors, scale, offset, go_cfg: GOConfig | None) -> np.
 
 
 def estimate(method, seq_t, ranges, anchors, scale, offset, go_cfg, desc, ground=None, learned=None,
-             rel_sigma=None, bar: bool = True) -> np.ndarray:
+             rel_sigma=None, learned_sigma=None, bar: bool = True) -> np.ndarray:
     """Tag positions (T, tags, 3) in the anchors' frame; ``bar``: a progress bar over GO's windows."""
     init = start(seq_t, ranges, anchors, scale, offset, go_cfg if method == "go" else None)
     if method == "multilateration":
@@ -56,7 +56,7 @@ def estimate(method, seq_t, ranges, anchors, scale, offset, go_cfg, desc, ground
 
     try:
         return graph_optimize(seq_t, ranges, anchors, init, scale, offset, go_cfg, progress, ground, alternatives,
-                              learned, rel_sigma)
+                              learned, rel_sigma, learned_sigma)
     finally:
         progress_bar.close()
 

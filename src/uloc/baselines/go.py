@@ -80,6 +80,15 @@ class GOConfig:
     # its input is near empty); a median keeps a steady drive's positions (that of a monotone
     # stretch is its middle value) and drops the jumps
     learned_smooth: int | None = None
+    # ... weakened where the learner says it is unsure (None: off): with a Gaussian head's
+    # per-step sigma, a tag's prior sigma is sigma_learned * max(1, head / learned_sigma_ref) **
+    # learned_sigma_power, head = the root of the sum of the three axes' variances (m; a head's
+    # sigma grows less than its error does, hence the power; ``graph_optimize(...,
+    # learned_sigma=...)`` takes the result per step and tag). Where one or two anchors are heard
+    # the learner's input is near empty and it can be tens of metres off; a head that knows
+    # this hands those steps back to the ranges and the motion priors
+    learned_sigma_ref: float | None = None
+    learned_sigma_power: float = 1.0
 
 
 def robust_weights(r: np.ndarray, loss: str, c: float) -> np.ndarray:
@@ -110,10 +119,11 @@ def _range_residuals(P, ranges, anchors, scale, offset, sigma):
     return ((scale * dist + offset - ranges)[heard]) / sigma
 
 
-def _learned_residuals(P, learned, cfg: GOConfig):
-    """(T, tags, 3) whitened offsets from the learned positions; zero where there are none (NaN)."""
+def _learned_residuals(P, learned, sigma):
+    """(T, tags, 3) offsets from the learned positions whitened by ``sigma`` (m: a scalar, or
+    (T, tags, 1) per step and tag); zero where there are none (NaN)."""
     known = np.isfinite(learned).all(axis=-1, keepdims=True)
-    return np.where(known, (P - np.where(known, learned, 0.0)) / cfg.sigma_learned, 0.0)
+    return np.where(known, (P - np.where(known, learned, 0.0)) / sigma, 0.0)
 
 
 def smooth_learned(learned: np.ndarray, half_width: int) -> np.ndarray:
@@ -132,7 +142,7 @@ def smooth_learned(learned: np.ndarray, half_width: int) -> np.ndarray:
 
 
 def _residuals(x, t, ranges, anchors, scale, offset, cfg: GOConfig, n_tags: int, sqrt_w, z_ground=None,
-               learned=None, sqrt_w_learned=None, sigma=None):
+               learned=None, sqrt_w_learned=None, sigma=None, sigma_learned=None):
     T = len(t)
     P = x.reshape(T, n_tags, 3)
     sigma = cfg.sigma_range if sigma is None else sigma
@@ -141,7 +151,7 @@ def _residuals(x, t, ranges, anchors, scale, offset, cfg: GOConfig, n_tags: int,
         on_map = np.isfinite(z_ground)
         res.append(np.where(on_map, (P[..., 2] - np.where(on_map, z_ground, 0.0)) / cfg.sigma_height, 0.0).ravel())
     if learned is not None:
-        res.append((_learned_residuals(P, learned, cfg) * sqrt_w_learned[..., None]).ravel())
+        res.append((_learned_residuals(P, learned, sigma_learned) * sqrt_w_learned[..., None]).ravel())
     if cfg.sigma_speed is not None and T >= 2:
         res.append(((P[1:] - P[:-1]) / np.diff(t)[:, None, None] / cfg.sigma_speed).ravel())
     if n_tags == 2 and cfg.lever is not None:
@@ -198,8 +208,13 @@ def _sparsity(T, ranges, n_tags, cfg: GOConfig):
     return sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(r, T * n_tags * 3))
 
 
+def _learned_sigma(cfg: GOConfig, learned_sigma):
+    """The learned prior's sigma: ``cfg.sigma_learned``, or per step and tag (T, tags, 1)."""
+    return cfg.sigma_learned if learned_sigma is None else np.asarray(learned_sigma, float)[..., None]
+
+
 def solve_window(t, ranges, anchors, x0, scale, offset, cfg: GOConfig, ground=None, learned=None,
-                 rel_sigma=None):
+                 rel_sigma=None, learned_sigma=None):
     T, n_tags = ranges.shape[:2]
     if cfg.sigma_height is not None and ground is None:
         raise ValueError("go.sigma_height needs a ground height map (training positions)")
@@ -210,6 +225,7 @@ def solve_window(t, ranges, anchors, x0, scale, offset, cfg: GOConfig, ground=No
     rounds = 1 if cfg.loss == "linear" and cfg.sigma_height is None else cfg.irls_iters
     gate_rounds = 0 if cfg.outlier_gate is None else cfg.gate_iters
     sigma = _range_sigma(ranges, cfg, rel_sigma)
+    sigma_learned = _learned_sigma(cfg, learned_sigma)
     learned_on = None  # (T, 1): the steps that get the learned prior (the ranges heard are fixed)
     if learned is not None and cfg.learned_max_anchors is not None:
         learned_on = ((ranges > 0).sum(axis=-1).max(axis=1) <= cfg.learned_max_anchors)[:, None]
@@ -224,14 +240,14 @@ def solve_window(t, ranges, anchors, x0, scale, offset, cfg: GOConfig, ground=No
         z_ground = None if cfg.sigma_height is None else ground(P[..., :2].reshape(-1, 2)).reshape(T, n_tags)
         sqrt_w_learned = None
         if learned is not None:  # Huber on each tag's whitened distance, held fixed within a round
-            d = np.linalg.norm(_learned_residuals(P, learned, cfg), axis=-1)
+            d = np.linalg.norm(_learned_residuals(P, learned, sigma_learned), axis=-1)
             sqrt_w_learned = np.sqrt(robust_weights(d, "huber", cfg.learned_f_scale))
             if learned_on is not None:
                 sqrt_w_learned = sqrt_w_learned * learned_on
         x = least_squares(
             _residuals, x,
             args=(t, ranges, anchors, scale, offset, cfg, n_tags, sqrt_w, z_ground, learned, sqrt_w_learned,
-                  sigma),
+                  sigma, sigma_learned),
             jac_sparsity=sparsity, method="trf", tr_solver="lsmr", max_nfev=cfg.max_nfev, x_scale="jac",
         ).x
     return x.reshape(T, n_tags, 3)
@@ -246,7 +262,7 @@ def _gated_cost(X, ranges, anchors, scale, offset, cfg: GOConfig) -> float:
 
 
 def _map_start(X, t, ranges, anchors, init, alternatives, scale, offset, cfg: GOConfig, ground, learned=None,
-               rel_sigma=None):
+               rel_sigma=None, learned_sigma=None):
     """X, or the on-map solution from an alternative start that explains the ranges at least as
     well when X lies off the map (see ``GOConfig.map_start``); init, alternatives: this window's
     first start and further starts, (T, tags, 3) each."""
@@ -257,7 +273,7 @@ def _map_start(X, t, ranges, anchors, init, alternatives, scale, offset, cfg: GO
     for start in alternatives:
         if np.array_equal(start, init):
             continue  # mostly: without an anchor this window does not hear; adds nothing
-        Y = solve_window(t, ranges, anchors, start, scale, offset, cfg, ground, learned, rel_sigma)
+        Y = solve_window(t, ranges, anchors, start, scale, offset, cfg, ground, learned, rel_sigma, learned_sigma)
         if off(Y) <= cfg.map_near:
             cost = _gated_cost(Y, ranges, anchors, scale, offset, cfg)
             if cost <= best_cost:
@@ -266,7 +282,8 @@ def _map_start(X, t, ranges, anchors, init, alternatives, scale, offset, cfg: GO
 
 
 def graph_optimize(t, ranges, anchors, init, scale=None, offset=None, cfg: GOConfig | None = None,
-                   progress=None, ground=None, alternatives=None, learned=None, rel_sigma=None) -> np.ndarray:
+                   progress=None, ground=None, alternatives=None, learned=None, rel_sigma=None,
+                   learned_sigma=None) -> np.ndarray:
     """Tag positions (T, tags, 3) from ranges (T, tags, A); init (T, tags, 3), e.g. from
     multilateration. Windows are solved in order, each starting from the previous one's overlap.
     ``ground``: the training positions (:class:`GroundMap`), for ``cfg.sigma_height`` and
@@ -274,7 +291,8 @@ def graph_optimize(t, ranges, anchors, init, scale=None, offset=None, cfg: GOCon
     ``cfg.map_start``; ``learned``: a learned model's tag positions (T, tags, 3) in the anchors'
     frame, NaN at steps it has none, for ``cfg.sigma_learned``; ``rel_sigma``: each range's sigma
     relative to ``cfg.sigma_range`` (T, tags, A), e.g. from :class:`uloc.baselines.ranging.RangeModel`
-    (None: all 1)."""
+    (None: all 1); ``learned_sigma``: the learned prior's sigma (m) per step and tag (T, tags), in
+    place of ``cfg.sigma_learned`` (e.g. from :func:`learned_sigma_from_head`)."""
     cfg = cfg or GOConfig()
     T = len(t)
     A = anchors.shape[0]
@@ -287,6 +305,10 @@ def graph_optimize(t, ranges, anchors, init, scale=None, offset=None, cfg: GOCon
     if rel_sigma is not None and (rel_sigma.shape != ranges.shape or not (rel_sigma[ranges > 0] > 0).all()):
         raise ValueError(f"rel_sigma must be positive where a range is heard, shape {ranges.shape}, "
                          f"got {rel_sigma.shape}")
+    if learned_sigma is not None and (learned is None or learned_sigma.shape != init.shape[:2]
+                                      or not (learned_sigma > 0).all()):
+        raise ValueError(f"learned_sigma must be positive, one per step and tag {init.shape[:2]}, with the "
+                         f"learned positions; got {getattr(learned_sigma, 'shape', None)}")
     if learned is not None and cfg.learned_smooth is not None:  # over the whole sequence, once
         learned = smooth_learned(learned, cfg.learned_smooth)
     out = init.astype(float).copy()
@@ -296,14 +318,28 @@ def graph_optimize(t, ranges, anchors, init, scale=None, offset=None, cfg: GOCon
         e = min(s + cfg.window, T)
         prior = None if learned is None else learned[s:e]
         rel = None if rel_sigma is None else rel_sigma[s:e]
-        X = solve_window(t[s:e], ranges[s:e], anchors, out[s:e], scale, offset, cfg, ground, prior, rel)
+        sig = None if learned_sigma is None else learned_sigma[s:e]
+        X = solve_window(t[s:e], ranges[s:e], anchors, out[s:e], scale, offset, cfg, ground, prior, rel, sig)
         if cfg.map_start is not None and alternatives:
             X = _map_start(X, t[s:e], ranges[s:e], anchors, init[s:e], [a[s:e] for a in alternatives],
-                           scale, offset, cfg, ground, prior, rel)
+                           scale, offset, cfg, ground, prior, rel, sig)
         out[s:e] = X
         if progress is not None:
             progress(i + 1, len(starts))
     return out
+
+
+def learned_sigma_from_head(std: np.ndarray, cfg: GOConfig) -> np.ndarray:
+    """The learned prior's sigma per step and tag (T, tags) from a Gaussian head's per-axis stds
+    (T, tags, 3; NaN where the learner has no estimate): ``cfg.sigma_learned`` times
+    max(1, head / ``cfg.learned_sigma_ref``) ** ``cfg.learned_sigma_power``, head the root of the
+    summed variances (a rotation does not change it, so the stds may be in the labels' frame).
+    See ``GOConfig.learned_sigma_ref``."""
+    if cfg.sigma_learned is None or cfg.learned_sigma_ref is None or not cfg.learned_sigma_ref > 0:
+        raise ValueError("learned_sigma_from_head needs go.sigma_learned and go.learned_sigma_ref > 0")
+    head = np.sqrt(np.sum(np.asarray(std, float) ** 2, axis=-1))
+    factor = np.maximum(1.0, np.nan_to_num(head, nan=0.0) / cfg.learned_sigma_ref) ** cfg.learned_sigma_power
+    return cfg.sigma_learned * factor
 
 
 class GroundMap:

@@ -49,6 +49,10 @@ go:
                       # 0.1, 1.0 and 2 chosen on a spatial hold-out of the training data (docs/experiments.md, Idea 4)
   learned_smooth: null  # steps: that prior from the learner's running median over 2k+1 steps (null: its raw
                       # estimates)
+  learned_sigma_ref: null  # m: that prior's sigma x max(1, the learner's head sigma / this) ** learned_sigma_power,
+                      # the head sigma the root of its three variances' sum (a model.head=gaussian run; null:
+                      # sigma_learned everywhere)
+  learned_sigma_power: 1.0
 # a range-error model from the training data's power readings (uloc.baselines.ranging; null: off):
 # per bin of first-path power (fps) and total - first-path power, the training ranges' median error
 # against the labels is subtracted from the ranges, and a range's sigma is ranging.sigma_typical (in

@@ -25,7 +25,7 @@ import numpy as np
 
 from uloc.baselines.calibration import calibrate_anchors
 from uloc.baselines.estimate import estimate_all
-from uloc.baselines.go import GOConfig, GroundMap
+from uloc.baselines.go import GOConfig, GroundMap, learned_sigma_from_head
 from uloc.baselines.ranging import RangeModel, fit_range_model
 from uloc.errors import ULocError
 from uloc.tasks import common
@@ -104,6 +104,14 @@ def baseline(cfg):
         raise ULocError("learned= needs go.sigma_learned=<m> (the learned prior's sigma), not null")
     if method != "go" and learned_path is not None:
         raise ULocError(f"learned= is a prior of method=go, not of method={method}")
+    ref = go_cfg.learned_sigma_ref
+    if ref is not None and (isinstance(ref, bool) or not isinstance(ref, int | float) or not ref > 0):
+        raise ULocError(f"go.learned_sigma_ref={ref}: a head sigma in metres > 0, or null")
+    power = go_cfg.learned_sigma_power
+    if isinstance(power, bool) or not isinstance(power, int | float) or not power > 0:
+        raise ULocError(f"go.learned_sigma_power={power}: a number > 0")
+    if ref is not None and learned_path is None:
+        raise ULocError("go.learned_sigma_ref weighs the learned prior: it needs learned=<predictions.csv>")
     learned_frame = None if learned_path is None else common.read_predictions(str(learned_path), "learned")
     dm = common.build_datamodule(cfg.data)
     if not hasattr(dm, "site"):
@@ -155,7 +163,7 @@ def baseline(cfg):
     split = dm.splits["test"]
     seqs = {s.name: s for s in dm.load_sequences("test")}
     ends = split.starts + dm.seq_len - 1
-    learned_rows = None
+    learned_rows = sigma_rows = None
     if learned_frame is not None:  # the learner's estimate at each window's last row (NaN elsewhere)
         common.check_test_windows(learned_frame, dm, "learned", learned_path)
         if dm.pos_dim != 3:
@@ -164,6 +172,13 @@ def baseline(cfg):
         learned_rows[ends] = common.read_positions(learned_frame, dm, "pred").reshape(len(ends), dm.num_tags, 3)
         if which == "surveyed":  # into the anchors' frame
             learned_rows = dm.label_to_g(site)(learned_rows)
+        if ref is not None:  # the head's sigma is the same in every rigid frame
+            if not any(c.startswith("std_") for c in learned_frame.columns):
+                raise ULocError(f"learned={learned_path}: go.learned_sigma_ref needs the learner's std columns "
+                                "(a model.head=gaussian run)")
+            std = np.full((len(split.t), dm.num_tags, 3), np.nan)
+            std[ends] = common.read_positions(learned_frame, dm, "std").reshape(len(ends), dm.num_tags, 3)
+            sigma_rows = learned_sigma_from_head(std, go_cfg)
     pred = np.zeros((len(split.t), dm.num_tags * 3))
     jobs = {}
     rows = {name: split.row_seq == i for i, name in enumerate(split.names)}  # each sequence's rows
@@ -173,8 +188,9 @@ def baseline(cfg):
         if model is not None:  # sigmas relative to ranging.sigma_typical
             ranges, rel_sigma = model.apply(ranges, _power(seq, dm, "test data"))
         learned = None if learned_rows is None else learned_rows[rows[name]]
+        learned_sigma = None if sigma_rows is None else sigma_rows[rows[name]]
         jobs[name] = ((method, seq.t, ranges, anchors, scale, offset, go_cfg, name),
-                      {"ground": ground, "learned": learned, "rel_sigma": rel_sigma})
+                      {"ground": ground, "learned": learned, "rel_sigma": rel_sigma, "learned_sigma": learned_sigma})
     procs = min(n_jobs, len(jobs)) if method == "go" else 1  # multilateration: seconds, not worth a process
     t0 = time.perf_counter()
     estimates = estimate_all(jobs, procs)
