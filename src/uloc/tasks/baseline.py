@@ -49,6 +49,11 @@ def _n_jobs(value) -> int:
     return value
 
 
+def _positive(value) -> bool:
+    """A number > 0: an int or a float, not a bool (nor NaN)."""
+    return not isinstance(value, bool) and isinstance(value, int | float) and value > 0
+
+
 def _power(seq, dm, path_hint: str):
     """The sequence's (T, tags, A, 2) power readings, or a one-line error naming it."""
     if seq.power is None:
@@ -105,11 +110,10 @@ def baseline(cfg):
     if method != "go" and learned_path is not None:
         raise ULocError(f"learned= is a prior of method=go, not of method={method}")
     ref = go_cfg.learned_sigma_ref
-    if ref is not None and (isinstance(ref, bool) or not isinstance(ref, int | float) or not ref > 0):
+    if ref is not None and not _positive(ref):
         raise ULocError(f"go.learned_sigma_ref={ref}: a head sigma in metres > 0, or null")
-    power = go_cfg.learned_sigma_power
-    if isinstance(power, bool) or not isinstance(power, int | float) or not power > 0:
-        raise ULocError(f"go.learned_sigma_power={power}: a number > 0")
+    if not _positive(go_cfg.learned_sigma_power):
+        raise ULocError(f"go.learned_sigma_power={go_cfg.learned_sigma_power}: a number > 0")
     if ref is not None and learned_path is None:
         raise ULocError("go.learned_sigma_ref weighs the learned prior: it needs learned=<predictions.csv>")
     learned_frame = None if learned_path is None else common.read_predictions(str(learned_path), "learned")
