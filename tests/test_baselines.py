@@ -19,6 +19,7 @@ from uloc.baselines.geometry import multilaterate
 from uloc.baselines.go import (
     GOConfig,
     GroundMap,
+    gate_learned,
     graph_optimize,
     learned_sigma_from_head,
     smooth_learned,
@@ -152,6 +153,39 @@ def test_smoothed_learned_prior_drops_a_jumpy_learners_jumps():
     med = graph_optimize(t, few, anchors, init, cfg=GOConfig(sigma_learned=1.0, learned_smooth=10), learned=learned)
     e_raw, e_med = rmse_mid(raw[stretch], pos[stretch]), rmse_mid(med[stretch], pos[stretch])
     assert e_med < 0.75 * e_raw, (e_med, e_raw)  # 1.53 m -> 1.05 m
+
+
+def test_learned_prior_without_the_learners_jumps():
+    # a position farther than learned_jump m from the running median is dropped (NaN: no prior there)
+    line = np.zeros((60, 2, 3))
+    line[:, :, 0] = np.arange(60.0)[:, None] * 0.3
+    jumpy = line.copy()
+    jumpy[[15, 30, 31], 0, 1] += 25.0
+    jumpy[:5] = np.nan
+    gated = gate_learned(jumpy, GOConfig(learned_jump=5.0, learned_jump_window=3))
+    dropped = ~np.isfinite(gated).all(axis=-1)
+    expected = np.zeros((60, 2), bool)
+    expected[:5] = True
+    expected[[15, 30, 31], 0] = True
+    np.testing.assert_array_equal(dropped, expected)
+    np.testing.assert_array_equal(gated[~dropped], jumpy[~dropped])
+    np.testing.assert_array_equal(gate_learned(jumpy, GOConfig()), jumpy)  # off
+    with pytest.raises(ValueError, match="learned_jump"):
+        gate_learned(jumpy, GOConfig(learned_jump=5.0, learned_jump_window=0))
+    # in an outage a learner 20 m off at 40 % of its steps drags GO; without its jumps much less
+    _, anchors, t, pos, ranges = simulate(rows=800, seed=4)
+    few = few_anchor_stretch(ranges, 300, 500, np.array([], int))
+    init = np.stack([multilaterate(few[:, k], anchors)[0] for k in range(2)], 1)
+    rng = np.random.default_rng(0)
+    learned = pos + rng.normal(0.0, 0.5, pos.shape)
+    learned[rng.random(len(pos)) < 0.4] += np.array([20.0, 0.0, 0.0])
+    learned[:20] = np.nan
+    stretch = slice(300, 500)
+    raw = graph_optimize(t, few, anchors, init, cfg=GOConfig(sigma_learned=1.0), learned=learned)
+    cfg = GOConfig(sigma_learned=1.0, learned_jump=5.0, learned_jump_window=20)  # (± 1 s: this drive turns)
+    jump = graph_optimize(t, few, anchors, init, cfg=cfg, learned=learned)
+    e_raw, e_jump = rmse_mid(raw[stretch], pos[stretch]), rmse_mid(jump[stretch], pos[stretch])
+    assert e_jump < 0.7 * e_raw, (e_jump, e_raw)  # 1.53 m -> 0.94 m
 
 
 def test_learned_prior_weakened_where_the_head_is_unsure():
@@ -529,7 +563,8 @@ def test_baseline_go_with_a_learned_prior_is_tagged_and_checked(tmp_path, gru_fi
         frame["std_" + c[len("pred_"):]] = 1.0
     frame.to_csv(with_std, index=False)
     baseline(compose_cfg(tmp_path / "power", [*fast, f"learned={with_std}", "seed=3", "ranging.model=power",
-                                              "go.learned_sigma_ref=1e9", "learned_name=gru"], "baseline"))
+                                              "go.learned_sigma_ref=1e9", "learned_name=gru", "go.learned_jump=1e9"],
+                                     "baseline"))
     client = mlflow.MlflowClient(os.environ["MLFLOW_TRACKING_URI"])
     runs = client.search_runs([e.experiment_id for e in client.search_experiments()], "tags.task = 'baseline'")
     assert {(r.data.tags["model"], r.data.tags["seed"]) for r in runs} == {("go+gru", "3"), ("go", "0"),
@@ -544,6 +579,8 @@ def test_baseline_go_with_a_learned_prior_is_tagged_and_checked(tmp_path, gru_fi
            "learned_sigma_ref weighs the learned prior": ["go.learned_sigma_ref=1"],
            "go.learned_sigma_power=0: a number": [f"learned={with_std}", "go.learned_sigma_ref=1",
                                                   "go.learned_sigma_power=0"],
+           "go.learned_jump=0: a distance": [f"learned={learned}", "go.learned_jump=0"],
+           "go.learned_jump_window=0: a number of steps": [f"learned={learned}", "go.learned_jump_window=0"],
            "not found": [f"learned={tmp_path / 'nope.csv'}"]}
     for message, overrides in bad.items():
         with pytest.raises(ULocError, match=message):

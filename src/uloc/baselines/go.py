@@ -89,6 +89,14 @@ class GOConfig:
     # this hands those steps back to the ranges and the motion priors
     learned_sigma_ref: float | None = None
     learned_sigma_power: float = 1.0
+    # ... without the learner's jumps (None: off): a tag's learned position is dropped (no prior at
+    # that step) where it lies more than learned_jump m from the learner's running median over
+    # 2 * learned_jump_window + 1 steps. Where one or two anchors are heard the learner can jump by
+    # tens of metres between windows 50 ms apart; a median in place of the raw estimates
+    # (learned_smooth) is wrong where the learner is wrong most of the time, while dropping the
+    # jumps keeps the raw estimates where they agree with their neighbours
+    learned_jump: float | None = None
+    learned_jump_window: int = 80
 
 
 def robust_weights(r: np.ndarray, loss: str, c: float) -> np.ndarray:
@@ -124,6 +132,22 @@ def _learned_residuals(P, learned, sigma):
     (T, tags, 1) per step and tag); zero where there are none (NaN)."""
     known = np.isfinite(learned).all(axis=-1, keepdims=True)
     return np.where(known, (P - np.where(known, learned, 0.0)) / sigma, 0.0)
+
+
+def gate_learned(learned: np.ndarray, cfg: GOConfig) -> np.ndarray:
+    """The learned positions (T, tags, 3) with NaN at the steps and tags that ``cfg.learned_jump``
+    drops (a jump away from the learner's running median); unchanged where it is off."""
+    out = learned.astype(float).copy()
+    if cfg.learned_jump is None:
+        return out
+    if not cfg.learned_jump > 0 or not isinstance(cfg.learned_jump_window, int) or cfg.learned_jump_window < 1:
+        raise ValueError(f"go.learned_jump must be > 0 m and go.learned_jump_window >= 1 steps, got "
+                         f"{cfg.learned_jump}, {cfg.learned_jump_window}")
+    known = np.isfinite(out).all(axis=-1)  # (T, tags)
+    median = smooth_learned(out, cfg.learned_jump_window)
+    with np.errstate(invalid="ignore"):
+        out[known & (np.linalg.norm(out - median, axis=-1) > cfg.learned_jump)] = np.nan
+    return out
 
 
 def smooth_learned(learned: np.ndarray, half_width: int) -> np.ndarray:
@@ -311,6 +335,8 @@ def graph_optimize(t, ranges, anchors, init, scale=None, offset=None, cfg: GOCon
                          f"learned positions; got {getattr(learned_sigma, 'shape', None)}")
     if learned is not None and cfg.learned_smooth is not None:  # over the whole sequence, once
         learned = smooth_learned(learned, cfg.learned_smooth)
+    if learned is not None and cfg.learned_jump is not None:  # without the learner's jumps
+        learned = gate_learned(learned, cfg)
     out = init.astype(float).copy()
     step = max(cfg.window - cfg.overlap, 1)
     starts = list(range(0, max(T - cfg.overlap, 1), step))

@@ -53,6 +53,10 @@ go:
                       # the head sigma the root of its three variances' sum (a model.head=gaussian run; null:
                       # sigma_learned everywhere)
   learned_sigma_power: 1.0
+  learned_jump: 20.0  # m: no prior at a step where the learner lies farther than this from its running median
+                      # over 2 learned_jump_window + 1 steps (a jump; null: off); 20 and 80 chosen on the
+                      # spatial hold-out (docs/experiments.md, Idea 8)
+  learned_jump_window: 80
 # a range-error model from the training data's power readings (uloc.baselines.ranging; null: off):
 # per bin of first-path power (fps) and total - first-path power, the training ranges' median error
 # against the labels is subtracted from the ranges, and a range's sigma is ranging.sigma_typical (in

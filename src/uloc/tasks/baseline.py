@@ -116,6 +116,12 @@ def baseline(cfg):
         raise ULocError(f"go.learned_sigma_power={go_cfg.learned_sigma_power}: a number > 0")
     if ref is not None and learned_path is None:
         raise ULocError("go.learned_sigma_ref weighs the learned prior: it needs learned=<predictions.csv>")
+    jump = go_cfg.learned_jump
+    if jump is not None and not _positive(jump):
+        raise ULocError(f"go.learned_jump={jump}: a distance in metres > 0, or null")
+    window = go_cfg.learned_jump_window
+    if isinstance(window, bool) or not isinstance(window, int) or window < 1:
+        raise ULocError(f"go.learned_jump_window={window}: a number of steps >= 1")
     learned_frame = None if learned_path is None else common.read_predictions(str(learned_path), "learned")
     dm = common.build_datamodule(cfg.data)
     if not hasattr(dm, "site"):
