@@ -85,6 +85,20 @@ def test_thread_budget_caps_blas_as_well_as_torch(monkeypatch):
         assert pool.submit(_blas_threads).result(timeout=120) == {1}
 
 
+def test_a_worker_orphaned_while_starting_exits():
+    """A GO worker whose parent died before it set its death signal (its getppid is no longer the
+    parent it was started by) exits in its initializer instead of waiting for work forever."""
+    import subprocess
+    import sys
+
+    code = "import os; from uloc.baselines.estimate import _worker_init; _worker_init({}); print('alive')"
+    orphan = subprocess.run([sys.executable, "-c", code.format("-1")], capture_output=True, text=True, timeout=120)
+    assert orphan.returncode == 1 and "alive" not in orphan.stdout, orphan.stderr
+    child = subprocess.run([sys.executable, "-c", code.format("os.getppid()")], capture_output=True, text=True,
+                           timeout=120)
+    assert child.returncode == 0 and "alive" in child.stdout, child.stderr
+
+
 def test_slurm_launcher_config_composes(tmp_path):
     from hydra import compose, initialize_config_module
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import ctypes
 import logging
 import multiprocessing
+import os
 import signal
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -66,9 +67,11 @@ def _timed(args: tuple, kwargs: dict) -> tuple[np.ndarray, float]:
     return estimate(*args, **kwargs), time.perf_counter() - t0
 
 
-def _worker_init() -> None:
+def _worker_init(parent: int | None = None) -> None:
     """A worker leaves Ctrl-C to its parent, which stops it, and ends with its parent (Linux
     PR_SET_PDEATHSIG), so that a parent killed by SIGTERM or SIGKILL leaves no solver running.
+    ``parent``: the parent's pid; a parent that died while this worker was still starting (before
+    the death signal was set, e.g. on a loaded machine) is caught by comparing it with getppid.
     It runs its BLAS on one thread: the workers are the parallelism (one per core of the budget),
     and OpenBLAS's own threads would double each worker's load for no gain."""
     threadpoolctl.threadpool_limits(1)
@@ -77,6 +80,8 @@ def _worker_init() -> None:
         ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # 1: PR_SET_PDEATHSIG
     except (OSError, AttributeError, TypeError):  # not Linux: no such call
         pass
+    if parent is not None and os.getppid() != parent:  # orphaned before the call above
+        os._exit(1)
 
 
 def _stop(pool: ProcessPoolExecutor) -> None:
@@ -99,7 +104,7 @@ def estimate_all(jobs: dict[str, tuple[tuple, dict]], n_jobs: int) -> dict[str, 
     try:
         # spawn, not fork: the parent has torch (and its thread pools) loaded, which fork does not copy safely
         with ProcessPoolExecutor(n_jobs, mp_context=multiprocessing.get_context("spawn"),
-                                 initializer=_worker_init) as pool:
+                                 initializer=_worker_init, initargs=(os.getpid(),)) as pool:
             try:
                 futures = {pool.submit(_timed, args, {**kwargs, "bar": False}): name
                            for name, (args, kwargs) in jobs.items()}
