@@ -126,6 +126,21 @@ def test_learned_prior_fills_a_few_anchor_stretch_and_yields_to_the_ranges():
         graph_optimize(t, few, anchors, init, cfg=cfg, learned=pos[:10])
 
 
+def jumpy_learner_outage():
+    """An 800-step drive with a 10 s outage (steps 300-500, no anchor heard) and a learner 0.5 m
+    off, and 20 m off at a random 40 % of its steps (``wrong``); no estimate for the first 20.
+    Returns t, the ranges, anchors, GO's start, the positions, the learned positions, wrong."""
+    _, anchors, t, pos, ranges = simulate(rows=800, seed=4)
+    few = few_anchor_stretch(ranges, 300, 500, np.array([], int))
+    init = np.stack([multilaterate(few[:, k], anchors)[0] for k in range(2)], 1)
+    rng = np.random.default_rng(0)
+    learned = pos + rng.normal(0.0, 0.5, pos.shape)
+    wrong = rng.random(len(pos)) < 0.4
+    learned[wrong] += np.array([20.0, 0.0, 0.0])
+    learned[:20] = np.nan
+    return t, few, anchors, init, pos, learned, wrong
+
+
 def test_smoothed_learned_prior_drops_a_jumpy_learners_jumps():
     # the running median keeps a steady drive and drops isolated jumps; NaN steps stay out
     line = np.zeros((60, 2, 3))
@@ -141,13 +156,7 @@ def test_smoothed_learned_prior_drops_a_jumpy_learners_jumps():
         smooth_learned(line, -1)
     # in an outage (no anchor heard) a learner that is 20 m off at 40 % of its steps drags GO; from its
     # running median much less
-    _, anchors, t, pos, ranges = simulate(rows=800, seed=4)
-    few = few_anchor_stretch(ranges, 300, 500, np.array([], int))
-    init = np.stack([multilaterate(few[:, k], anchors)[0] for k in range(2)], 1)
-    rng = np.random.default_rng(0)
-    learned = pos + rng.normal(0.0, 0.5, pos.shape)
-    learned[rng.random(len(pos)) < 0.4] += np.array([20.0, 0.0, 0.0])
-    learned[:20] = np.nan
+    t, few, anchors, init, pos, learned, _ = jumpy_learner_outage()
     stretch = slice(300, 500)
     raw = graph_optimize(t, few, anchors, init, cfg=GOConfig(sigma_learned=1.0), learned=learned)
     med = graph_optimize(t, few, anchors, init, cfg=GOConfig(sigma_learned=1.0, learned_smooth=10), learned=learned)
@@ -173,13 +182,7 @@ def test_learned_prior_without_the_learners_jumps():
     with pytest.raises(ValueError, match="learned_jump"):
         gate_learned(jumpy, GOConfig(learned_jump=5.0, learned_jump_window=0))
     # in an outage a learner 20 m off at 40 % of its steps drags GO; without its jumps much less
-    _, anchors, t, pos, ranges = simulate(rows=800, seed=4)
-    few = few_anchor_stretch(ranges, 300, 500, np.array([], int))
-    init = np.stack([multilaterate(few[:, k], anchors)[0] for k in range(2)], 1)
-    rng = np.random.default_rng(0)
-    learned = pos + rng.normal(0.0, 0.5, pos.shape)
-    learned[rng.random(len(pos)) < 0.4] += np.array([20.0, 0.0, 0.0])
-    learned[:20] = np.nan
+    t, few, anchors, init, pos, learned, _ = jumpy_learner_outage()
     stretch = slice(300, 500)
     raw = graph_optimize(t, few, anchors, init, cfg=GOConfig(sigma_learned=1.0), learned=learned)
     cfg = GOConfig(sigma_learned=1.0, learned_jump=5.0, learned_jump_window=20)  # (± 1 s: this drive turns)
@@ -200,14 +203,7 @@ def test_learned_prior_weakened_where_the_head_is_unsure():
         learned_sigma_from_head(std, GOConfig(sigma_learned=0.1))
     # in an outage a learner 20 m off at 40 % of its steps drags GO; if its head says so there
     # (sigma 20 m against 0.5 m) the prior at those steps is weak and GO keeps to the good ones
-    _, anchors, t, pos, ranges = simulate(rows=800, seed=4)
-    few = few_anchor_stretch(ranges, 300, 500, np.array([], int))
-    init = np.stack([multilaterate(few[:, k], anchors)[0] for k in range(2)], 1)
-    rng = np.random.default_rng(0)
-    learned = pos + rng.normal(0.0, 0.5, pos.shape)
-    wrong = rng.random(len(pos)) < 0.4
-    learned[wrong] += np.array([20.0, 0.0, 0.0])
-    learned[:20] = np.nan
+    t, few, anchors, init, pos, learned, wrong = jumpy_learner_outage()
     std = np.full(pos.shape, 0.5 / np.sqrt(3))
     std[wrong] = 20.0 / np.sqrt(3)
     cfg = GOConfig(sigma_learned=1.0, learned_sigma_ref=0.5)
