@@ -20,8 +20,9 @@ TORCH_SPEC = os.environ.get("ULOC_TORCH_SPEC", "torch==2.13.0")
 def test(session: nox.Session) -> None:
     session.install(*shlex.split(TORCH_SPEC))
     session.install("-e", ".[dev,bench]")  # bench: mambapy, for the parity test
-    # one worker per core (pytest-xdist); ``nox -s test -- -q -x tests/test_fit.py`` runs a choice
-    session.run("python", "-m", "pytest", *(session.posargs or ["-q", "-n", "auto"]))
+    # one worker per core (pytest-xdist; tests marked with one xdist_group share a worker and its
+    # module fixtures); ``nox -s test -- -q -x tests/test_fit.py`` runs a choice
+    session.run("python", "-m", "pytest", *(session.posargs or ["-q", "-n", "auto", "--dist", "loadgroup"]))
 
 
 @nox.session

@@ -126,10 +126,16 @@ def test_learned_prior_fills_a_few_anchor_stretch_and_yields_to_the_ranges():
         graph_optimize(t, few, anchors, init, cfg=cfg, learned=pos[:10])
 
 
-def jumpy_learner_outage():
+OUTAGE = slice(300, 500)  # the steps of jumpy_outage's outage
+
+
+@pytest.fixture(scope="module")
+def jumpy_outage():
     """An 800-step drive with a 10 s outage (steps 300-500, no anchor heard) and a learner 0.5 m
     off, and 20 m off at a random 40 % of its steps (``wrong``); no estimate for the first 20.
-    Returns t, the ranges, anchors, GO's start, the positions, the learned positions, wrong."""
+    Returns t, the ranges, anchors, GO's start, the positions, the learned positions, wrong, and
+    GO's error in the outage with that learner's raw estimates as its prior (sigma_learned 1 m):
+    the three tests below compare with it (one xdist group, so it is solved once)."""
     _, anchors, t, pos, ranges = simulate(rows=800, seed=4)
     few = few_anchor_stretch(ranges, 300, 500, np.array([], int))
     init = np.stack([multilaterate(few[:, k], anchors)[0] for k in range(2)], 1)
@@ -138,10 +144,12 @@ def jumpy_learner_outage():
     wrong = rng.random(len(pos)) < 0.4
     learned[wrong] += np.array([20.0, 0.0, 0.0])
     learned[:20] = np.nan
-    return t, few, anchors, init, pos, learned, wrong
+    raw = graph_optimize(t, few, anchors, init, cfg=GOConfig(sigma_learned=1.0), learned=learned)
+    return t, few, anchors, init, pos, learned, wrong, rmse_mid(raw[OUTAGE], pos[OUTAGE])
 
 
-def test_smoothed_learned_prior_drops_a_jumpy_learners_jumps():
+@pytest.mark.xdist_group("jumpy_outage")
+def test_smoothed_learned_prior_drops_a_jumpy_learners_jumps(jumpy_outage):
     # the running median keeps a steady drive and drops isolated jumps; NaN steps stay out
     line = np.zeros((60, 2, 3))
     line[:, :, 0] = np.arange(60.0)[:, None] * 0.3  # 0.3 m per step
@@ -156,15 +164,14 @@ def test_smoothed_learned_prior_drops_a_jumpy_learners_jumps():
         smooth_learned(line, -1)
     # in an outage (no anchor heard) a learner that is 20 m off at 40 % of its steps drags GO; from its
     # running median much less
-    t, few, anchors, init, pos, learned, _ = jumpy_learner_outage()
-    stretch = slice(300, 500)
-    raw = graph_optimize(t, few, anchors, init, cfg=GOConfig(sigma_learned=1.0), learned=learned)
+    t, few, anchors, init, pos, learned, _, e_raw = jumpy_outage
     med = graph_optimize(t, few, anchors, init, cfg=GOConfig(sigma_learned=1.0, learned_smooth=10), learned=learned)
-    e_raw, e_med = rmse_mid(raw[stretch], pos[stretch]), rmse_mid(med[stretch], pos[stretch])
+    e_med = rmse_mid(med[OUTAGE], pos[OUTAGE])
     assert e_med < 0.75 * e_raw, (e_med, e_raw)  # 1.53 m -> 1.05 m
 
 
-def test_learned_prior_without_the_learners_jumps():
+@pytest.mark.xdist_group("jumpy_outage")
+def test_learned_prior_without_the_learners_jumps(jumpy_outage):
     # a position farther than learned_jump m from the running median is dropped (NaN: no prior there)
     line = np.zeros((60, 2, 3))
     line[:, :, 0] = np.arange(60.0)[:, None] * 0.3
@@ -182,16 +189,15 @@ def test_learned_prior_without_the_learners_jumps():
     with pytest.raises(ValueError, match="learned_jump"):
         gate_learned(jumpy, GOConfig(learned_jump=5.0, learned_jump_window=0))
     # in an outage a learner 20 m off at 40 % of its steps drags GO; without its jumps much less
-    t, few, anchors, init, pos, learned, _ = jumpy_learner_outage()
-    stretch = slice(300, 500)
-    raw = graph_optimize(t, few, anchors, init, cfg=GOConfig(sigma_learned=1.0), learned=learned)
+    t, few, anchors, init, pos, learned, _, e_raw = jumpy_outage
     cfg = GOConfig(sigma_learned=1.0, learned_jump=5.0, learned_jump_window=20)  # (± 1 s: this drive turns)
     jump = graph_optimize(t, few, anchors, init, cfg=cfg, learned=learned)
-    e_raw, e_jump = rmse_mid(raw[stretch], pos[stretch]), rmse_mid(jump[stretch], pos[stretch])
+    e_jump = rmse_mid(jump[OUTAGE], pos[OUTAGE])
     assert e_jump < 0.7 * e_raw, (e_jump, e_raw)  # 1.53 m -> 0.94 m
 
 
-def test_learned_prior_weakened_where_the_head_is_unsure():
+@pytest.mark.xdist_group("jumpy_outage")
+def test_learned_prior_weakened_where_the_head_is_unsure(jumpy_outage):
     # the sigma per step and tag: sigma_learned x max(1, head / ref), the head the root of the
     # summed variances; no estimate (NaN): sigma_learned
     cfg = GOConfig(sigma_learned=0.1, learned_sigma_ref=2.0)
@@ -203,15 +209,13 @@ def test_learned_prior_weakened_where_the_head_is_unsure():
         learned_sigma_from_head(std, GOConfig(sigma_learned=0.1))
     # in an outage a learner 20 m off at 40 % of its steps drags GO; if its head says so there
     # (sigma 20 m against 0.5 m) the prior at those steps is weak and GO keeps to the good ones
-    t, few, anchors, init, pos, learned, wrong = jumpy_learner_outage()
+    t, few, anchors, init, pos, learned, wrong, e_raw = jumpy_outage
     std = np.full(pos.shape, 0.5 / np.sqrt(3))
     std[wrong] = 20.0 / np.sqrt(3)
-    cfg = GOConfig(sigma_learned=1.0, learned_sigma_ref=0.5)
-    stretch = slice(300, 500)
-    raw = graph_optimize(t, few, anchors, init, cfg=cfg, learned=learned)
+    cfg = GOConfig(sigma_learned=1.0, learned_sigma_ref=0.5)  # (without learned_sigma: the raw prior)
     head = graph_optimize(t, few, anchors, init, cfg=cfg, learned=learned,
                           learned_sigma=learned_sigma_from_head(std, cfg))
-    e_raw, e_head = rmse_mid(raw[stretch], pos[stretch]), rmse_mid(head[stretch], pos[stretch])
+    e_head = rmse_mid(head[OUTAGE], pos[OUTAGE])
     assert e_head < 0.7 * e_raw, (e_head, e_raw)  # 1.53 m -> 0.94 m
     # a head that is sure everywhere (sigma_learned at every step): the plain prior's solution
     part = slice(250, 400)
