@@ -6,6 +6,7 @@ import json
 import os
 import signal
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import mlflow
@@ -22,6 +23,7 @@ from uloc.baselines.go import (
     gate_learned,
     graph_optimize,
     learned_sigma_from_head,
+    path_directions,
     smooth_learned,
 )
 from uloc.baselines.ranging import fit_range_model
@@ -62,6 +64,9 @@ def few_anchor_stretch(ranges, start, stop, keep):
     return out
 
 
+OUTAGE = slice(300, 500)  # the few-anchor stretch or outage of the 800-step drives below
+
+
 def test_height_and_speed_priors_help_where_few_anchors_are_heard():
     _, anchors, t, pos, ranges = simulate(rows=800, seed=4)
     heard = (ranges > 0).any(1).sum(0)  # per anchor: steps heard
@@ -85,6 +90,63 @@ def test_height_and_speed_priors_help_where_few_anchors_are_heard():
     far = GroundMap(pos + np.array([1e4, 0, 0]), max_distance=10.0)
     off_map = graph_optimize(t, few, anchors, init, cfg=GOConfig(sigma_height=0.5), ground=far)
     np.testing.assert_allclose(off_map, plain, atol=0.01)  # solver tolerance; the prior moves it metres
+
+
+def l_drive(T=400, speed=7.0, radius=10.0, dt=0.05):
+    """Both tags (0.8 m apart, along the heading) on a drive at ``speed`` m/s: 60 m along x, a
+    quarter circle of ``radius`` m, then along y. Returns t (T,) and the positions (T, 2, 3)."""
+    s = np.arange(T) * dt * speed  # the arc length
+    a, arc = 60.0, np.pi / 2 * radius
+    phi = np.clip((s - a) / radius, 0, np.pi / 2)
+    xy = np.where((s < a)[:, None], np.stack([s, 0 * s], 1),
+                  np.where((s < a + arc)[:, None], np.stack([a + radius * np.sin(phi), radius * (1 - np.cos(phi))], 1),
+                           np.stack([np.full_like(s, a + radius), radius + s - a - arc], 1)))
+    heading = np.stack([np.cos(phi), np.sin(phi)], 1)
+    mid = np.c_[xy, np.zeros(T)]
+    lever = 0.4 * np.c_[heading, np.zeros(T)]
+    return np.arange(T) * dt, np.stack([mid + lever, mid - lever], 1)
+
+
+def test_path_directions_are_the_drives_own_and_unknown_where_it_stands():
+    t, pos = l_drive()
+    d = path_directions(pos, t)
+    assert d.shape == (len(t), 2, 2)
+    np.testing.assert_allclose(d[10:50, 0], [[7.0, 0.0]] * 40, atol=1e-9)  # along x at 7 m/s
+    np.testing.assert_allclose(d[-50:-10, 1], [[0.0, 7.0]] * 40, atol=1e-9)  # then along y
+    stand = pos.copy()
+    stand[100:] = stand[100]  # stops at step 100
+    assert np.isnan(path_directions(stand, t)[102:]).all() and np.isfinite(path_directions(stand, t)[:99]).all()
+    with pytest.raises(ValueError, match="directions"):
+        GroundMap(pos, directions=d[:10])
+
+
+def test_road_prior_holds_a_one_anchor_stretch_to_the_mapped_path():
+    # 10 s with one anchor heard, through a turn at 7 m/s: the range leaves a circle, and the
+    # motion priors (zero velocity, constant velocity) cut the corner and lag; the mapped path
+    # (here a training drive along it) fixes the distance across it
+    t, pos = l_drive()
+    anchors = np.array([[0.0, 25, 3], [40, -25, 3], [90, 20, 3], [50, 80, 3]])
+    rng = np.random.default_rng(0)
+    ranges = np.linalg.norm(pos[:, :, None] - anchors[None, None], axis=-1) + rng.normal(0, 0.1, (len(t), 2, 4))
+    ranges[120:320, :, 1:] = 0.0
+    init = np.stack([multilaterate(ranges[:, k], anchors)[0] for k in range(2)], 1)
+    ground = GroundMap(pos, directions=path_directions(pos, t))
+    base = GOConfig(sigma_height=0.5, sigma_speed=0.5)
+    stretch = slice(120, 320)
+    plain = graph_optimize(t, ranges, anchors, init, cfg=base, ground=ground)
+    road = graph_optimize(t, ranges, anchors, init, cfg=replace(base, sigma_road=1.0), ground=ground)
+    e_plain, e_road = rmse_mid(plain[stretch], pos[stretch]), rmse_mid(road[stretch], pos[stretch])
+    assert e_road < 0.7 * e_plain, (e_road, e_plain)  # 8.9 m -> 5.1 m
+    # a map whose paths lie nowhere within road_near, or that knows no directions, says nothing
+    part = slice(100, 300)
+    speed = replace(base, sigma_height=None)
+    ref = graph_optimize(t[part], ranges[part], anchors, init[part], cfg=speed)
+    for other in (GroundMap(pos + np.array([0.0, 50, 0]), directions=path_directions(pos, t)), GroundMap(pos)):
+        alone = graph_optimize(t[part], ranges[part], anchors, init[part], cfg=replace(speed, sigma_road=1.0),
+                               ground=other)
+        np.testing.assert_allclose(alone, ref, atol=0.01)
+    with pytest.raises(ValueError, match="sigma_road"):
+        graph_optimize(t, ranges, anchors, init, cfg=GOConfig(sigma_road=1.0))
 
 
 def test_learned_prior_fills_a_few_anchor_stretch_and_yields_to_the_ranges():
@@ -124,9 +186,6 @@ def test_learned_prior_fills_a_few_anchor_stretch_and_yields_to_the_ranges():
         graph_optimize(t, few, anchors, init, cfg=cfg)
     with pytest.raises(ValueError, match="learned"):
         graph_optimize(t, few, anchors, init, cfg=cfg, learned=pos[:10])
-
-
-OUTAGE = slice(300, 500)  # the steps of jumpy_outage's outage
 
 
 @pytest.fixture(scope="module")
@@ -563,7 +622,8 @@ def test_baseline_go_with_a_learned_prior_is_tagged_and_checked(tmp_path, gru_fi
         frame["std_" + c[len("pred_"):]] = 1.0
     frame.to_csv(with_std, index=False)
     baseline(compose_cfg(tmp_path / "power", [*fast, f"learned={with_std}", "seed=3", "ranging.model=power",
-                                              "go.learned_sigma_ref=1e9", "learned_name=gru", "go.learned_jump=1e9"],
+                                              "go.learned_sigma_ref=1e9", "learned_name=gru", "go.learned_jump=1e9",
+                                              "go.sigma_road=1.0"],  # (and the road prior: the paths' directions)
                                      "baseline"))
     client = mlflow.MlflowClient(os.environ["MLFLOW_TRACKING_URI"])
     runs = client.search_runs([e.experiment_id for e in client.search_experiments()], "tags.task = 'baseline'")
@@ -581,6 +641,9 @@ def test_baseline_go_with_a_learned_prior_is_tagged_and_checked(tmp_path, gru_fi
                                                   "go.learned_sigma_power=0"],
            "go.learned_jump=0: a distance": [f"learned={learned}", "go.learned_jump=0"],
            "go.learned_jump_window=0: a number of steps": [f"learned={learned}", "go.learned_jump_window=0"],
+           "go.sigma_road=0: a distance": ["go.sigma_road=0"],
+           "go.road_near=-1: a distance": ["go.road_near=-1"],
+           "go.road_max_anchors=1.5: a number of anchors": ["go.road_max_anchors=1.5"],
            "not found": [f"learned={tmp_path / 'nope.csv'}"]}
     for message, overrides in bad.items():
         with pytest.raises(ULocError, match=message):

@@ -97,6 +97,18 @@ class GOConfig:
     # jumps keeps the raw estimates where they agree with their neighbours
     learned_jump: float | None = None
     learned_jump_window: int = 80
+    # road prior (None: off): at the steps at which no tag hears more than road_max_anchors
+    # anchors (None: at every step), each tag's distance across the prior map's path, sigma_road
+    # m: its xy offset from the nearest training position, within road_near m of the current
+    # estimate, along that position's normal (the path's direction there: the training drive's
+    # own at that step), both held fixed within a reweighting round like the ground height. Only
+    # across the path: a tie to the nearest point itself would hold the vehicle where it was at
+    # the round's start. With one or two anchors heard on a mapped road the ranges leave a circle
+    # or two points; the road is what a driver knows there. Off the map (farther than road_near)
+    # and where the training drive stood still (no direction) it says nothing
+    sigma_road: float | None = None
+    road_near: float = 5.0
+    road_max_anchors: int | None = 2
 
 
 def robust_weights(r: np.ndarray, loss: str, c: float) -> np.ndarray:
@@ -166,7 +178,7 @@ def smooth_learned(learned: np.ndarray, half_width: int) -> np.ndarray:
 
 
 def _residuals(x, t, ranges, anchors, scale, offset, cfg: GOConfig, n_tags: int, sqrt_w, z_ground=None,
-               learned=None, sqrt_w_learned=None, sigma=None, sigma_learned=None):
+               learned=None, sqrt_w_learned=None, sigma=None, sigma_learned=None, xy_road=None):
     T = len(t)
     P = x.reshape(T, n_tags, 3)
     sigma = cfg.sigma_range if sigma is None else sigma
@@ -176,6 +188,10 @@ def _residuals(x, t, ranges, anchors, scale, offset, cfg: GOConfig, n_tags: int,
         res.append(np.where(on_map, (P[..., 2] - np.where(on_map, z_ground, 0.0)) / cfg.sigma_height, 0.0).ravel())
     if learned is not None:
         res.append((_learned_residuals(P, learned, sigma_learned) * sqrt_w_learned[..., None]).ravel())
+    if xy_road is not None:  # no factor (a zero residual) where no road is near or it is not used
+        q, n = xy_road
+        across = np.sum((P[..., :2] - np.nan_to_num(q)) * np.nan_to_num(n), axis=-1)  # 0 where n is NaN
+        res.append((across / cfg.sigma_road).ravel())
     if cfg.sigma_speed is not None and T >= 2:
         res.append(((P[1:] - P[:-1]) / np.diff(t)[:, None, None] / cfg.sigma_speed).ravel())
     if n_tags == 2 and cfg.lever is not None:
@@ -220,6 +236,10 @@ def _sparsity(T, ranges, n_tags, cfg: GOConfig):
         cols += list(range(T * n_tags * 3))
         rows += list(range(r, r + T * n_tags * 3))
         r += T * n_tags * 3
+    if cfg.sigma_road is not None:  # one row per (step, tag): its x and y
+        cols += [j * 3 + i for j in range(T * n_tags) for i in (0, 1)]
+        rows += [r + j for j in range(T * n_tags) for _ in (0, 1)]
+        r += T * n_tags
     if cfg.sigma_speed is not None and T >= 2:  # first differences (speed)
         r = _stencil_rows(rows, cols, r, T, n_tags, width=2)
     if n_tags == 2 and cfg.lever is not None:
@@ -240,8 +260,8 @@ def _learned_sigma(cfg: GOConfig, learned_sigma):
 def solve_window(t, ranges, anchors, x0, scale, offset, cfg: GOConfig, ground=None, learned=None,
                  rel_sigma=None, learned_sigma=None):
     T, n_tags = ranges.shape[:2]
-    if cfg.sigma_height is not None and ground is None:
-        raise ValueError("go.sigma_height needs a ground height map (training positions)")
+    if (cfg.sigma_height is not None or cfg.sigma_road is not None) and ground is None:
+        raise ValueError("go.sigma_height and go.sigma_road need the training positions (ground map)")
     if (cfg.sigma_learned is None) != (learned is None):
         raise ValueError("go.sigma_learned and the learned positions go together")
     sparsity = _sparsity(T, ranges, n_tags, cfg)
@@ -253,6 +273,10 @@ def solve_window(t, ranges, anchors, x0, scale, offset, cfg: GOConfig, ground=No
     learned_on = None  # (T, 1): the steps that get the learned prior (the ranges heard are fixed)
     if learned is not None and cfg.learned_max_anchors is not None:
         learned_on = ((ranges > 0).sum(axis=-1).max(axis=1) <= cfg.learned_max_anchors)[:, None]
+    road_on = None  # (T,): the steps that get the road prior
+    if cfg.sigma_road is not None:
+        road_on = np.ones(T, bool) if cfg.road_max_anchors is None else \
+            (ranges > 0).sum(axis=-1).max(axis=1) <= cfg.road_max_anchors
     for i in range(rounds + gate_rounds):
         P = x.reshape(T, n_tags, 3)
         r = _range_residuals(P, ranges, anchors, scale, offset, sigma)
@@ -262,6 +286,12 @@ def solve_window(t, ranges, anchors, x0, scale, offset, cfg: GOConfig, ground=No
         sqrt_w = np.sqrt(w)
         # the ground height under the current estimate, held fixed within a round
         z_ground = None if cfg.sigma_height is None else ground(P[..., :2].reshape(-1, 2)).reshape(T, n_tags)
+        xy_road = None  # the nearest training xy and its path's normal, also fixed within a round
+        if road_on is not None:
+            q, n = ground.road(P[..., :2].reshape(-1, 2), cfg.road_near)
+            q, n = q.reshape(T, n_tags, 2), n.reshape(T, n_tags, 2)
+            n[~road_on] = np.nan
+            xy_road = (q, n)
         sqrt_w_learned = None
         if learned is not None:  # Huber on each tag's whitened distance, held fixed within a round
             d = np.linalg.norm(_learned_residuals(P, learned, sigma_learned), axis=-1)
@@ -271,7 +301,7 @@ def solve_window(t, ranges, anchors, x0, scale, offset, cfg: GOConfig, ground=No
         x = least_squares(
             _residuals, x,
             args=(t, ranges, anchors, scale, offset, cfg, n_tags, sqrt_w, z_ground, learned, sqrt_w_learned,
-                  sigma, sigma_learned),
+                  sigma, sigma_learned, xy_road),
             jac_sparsity=sparsity, method="trf", tr_solver="lsmr", max_nfev=cfg.max_nfev, x_scale="jac",
         ).x
     return x.reshape(T, n_tags, 3)
@@ -310,7 +340,7 @@ def graph_optimize(t, ranges, anchors, init, scale=None, offset=None, cfg: GOCon
                    learned_sigma=None) -> np.ndarray:
     """Tag positions (T, tags, 3) from ranges (T, tags, A); init (T, tags, 3), e.g. from
     multilateration. Windows are solved in order, each starting from the previous one's overlap.
-    ``ground``: the training positions (:class:`GroundMap`), for ``cfg.sigma_height`` and
+    ``ground``: the training positions (:class:`GroundMap`), for ``cfg.sigma_height``, ``cfg.sigma_road`` and
     ``cfg.map_start``; ``alternatives``: further starts (list of (T, tags, 3)) for
     ``cfg.map_start``; ``learned``: a learned model's tag positions (T, tags, 3) in the anchors'
     frame, NaN at steps it has none, for ``cfg.sigma_learned``; ``rel_sigma``: each range's sigma
@@ -368,27 +398,60 @@ def learned_sigma_from_head(std: np.ndarray, cfg: GOConfig) -> np.ndarray:
     return cfg.sigma_learned * factor
 
 
+def path_directions(pos: np.ndarray, t: np.ndarray, min_speed: float = 0.5) -> np.ndarray:
+    """A drive's direction in xy at each step (T, ..., 2; from positions (T, ..., 3) at times
+    (T,)): the central difference's; NaN where it moves slower than min_speed m/s (standing, its
+    heading unknown from its positions) and where the drive has one step."""
+    pos, t = np.asarray(pos, float), np.asarray(t, float)
+    if len(t) < 2:
+        return np.full((*pos.shape[:-1], 2), np.nan)
+    v = np.gradient(pos[..., :2], t, axis=0)
+    with np.errstate(invalid="ignore"):
+        slow = ~(np.linalg.norm(v, axis=-1) >= min_speed)
+    v[slow] = np.nan
+    return v
+
+
 class GroundMap:
     """The prior map's ground height: z of the training position nearest in xy (tags' positions
     in the anchors' frame), so a tag's height can be tied to the terrain it drives on. Where the
     nearest training position is farther than ``max_distance`` m in xy the map says nothing (NaN:
-    no height factor there), as the terrain off the map is unknown."""
+    no height factor there), as the terrain off the map is unknown. With the training drives'
+    directions it is also the map's paths, for the road prior (:meth:`road`)."""
 
-    def __init__(self, positions: np.ndarray, max_distance: float | None = 10.0, max_points: int = 200_000):
+    def __init__(self, positions: np.ndarray, max_distance: float | None = 10.0, max_points: int = 200_000,
+                 directions: np.ndarray | None = None):
+        """``directions``: the path's direction (xy, any length; NaN where unknown) at each
+        position, for :meth:`road` (:func:`path_directions` gives the training drives' own)."""
         from scipy.spatial import cKDTree
 
         p = np.asarray(positions, float).reshape(-1, 3)
-        p = p[np.isfinite(p).all(axis=1)]
+        d = np.full((len(p), 2), np.nan) if directions is None else np.asarray(directions, float).reshape(-1, 2)
+        if len(d) != len(p):
+            raise ValueError(f"GroundMap: {len(d)} directions for {len(p)} positions")
+        keep = np.isfinite(p).all(axis=1)
+        p, d = p[keep], d[keep]
         if len(p) == 0:
             raise ValueError("GroundMap: no training positions")
         if len(p) > max_points:  # 50 ms steps are dense: a regular subsample keeps the shape
-            p = p[:: int(np.ceil(len(p) / max_points))]
+            every = int(np.ceil(len(p) / max_points))
+            p, d = p[::every], d[::every]
         self.tree, self.z = cKDTree(p[:, :2]), p[:, 2]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            unit = d / np.linalg.norm(d, axis=1, keepdims=True)
+        self.normal = np.stack([-unit[:, 1], unit[:, 0]], 1)  # NaN where the direction is unknown
         self.max_distance = np.inf if max_distance is None else float(max_distance)
 
     def __call__(self, xy: np.ndarray) -> np.ndarray:
         dist, idx = self.tree.query(np.asarray(xy, float))
         return np.where(dist <= self.max_distance, self.z[idx], np.nan)
+
+    def road(self, xy: np.ndarray, max_distance: float) -> tuple[np.ndarray, np.ndarray]:
+        """For points (M, 2): the nearest training position's xy (M, 2) and the unit normal of the
+        path there (M, 2); NaN where it is farther than max_distance m or has no direction."""
+        dist, idx = self.tree.query(np.asarray(xy, float))
+        near = (dist <= max_distance)[:, None]
+        return np.where(near, self.tree.data[idx], np.nan), np.where(near, self.normal[idx], np.nan)
 
     def distance(self, xy: np.ndarray) -> np.ndarray:
         """xy distance (M,) from points (M, 2) to the nearest training position (no gate)."""

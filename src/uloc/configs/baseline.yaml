@@ -57,6 +57,11 @@ go:
                       # over 2 learned_jump_window + 1 steps (a jump; null: off); 20 and 80 chosen on the
                       # spatial hold-out (docs/experiments.md, Idea 8)
   learned_jump_window: 80
+  sigma_road: null    # m: at the steps at which no tag hears more than road_max_anchors anchors (null: at every
+                      # step), tie each tag's xy to the nearest training position within road_near m (the
+                      # prior map's roads; null: off)
+  road_near: 5.0
+  road_max_anchors: 2
 # a range-error model from the training data's power readings (uloc.baselines.ranging; null: off):
 # per bin of first-path power (fps) and total - first-path power, the training ranges' median error
 # against the labels is subtracted from the ranges, and a range's sigma is ranging.sigma_typical (in

@@ -25,7 +25,7 @@ import numpy as np
 
 from uloc.baselines.calibration import calibrate_anchors
 from uloc.baselines.estimate import estimate_all
-from uloc.baselines.go import GOConfig, GroundMap, learned_sigma_from_head
+from uloc.baselines.go import GOConfig, GroundMap, learned_sigma_from_head, path_directions
 from uloc.baselines.ranging import RangeModel, fit_range_model
 from uloc.errors import ULocError
 from uloc.tasks import common
@@ -122,6 +122,14 @@ def baseline(cfg):
     window = go_cfg.learned_jump_window
     if isinstance(window, bool) or not isinstance(window, int) or window < 1:
         raise ULocError(f"go.learned_jump_window={window}: a number of steps >= 1")
+    road = go_cfg.sigma_road
+    if road is not None and not _positive(road):
+        raise ULocError(f"go.sigma_road={road}: a distance in metres > 0, or null")
+    if not _positive(go_cfg.road_near):
+        raise ULocError(f"go.road_near={go_cfg.road_near}: a distance in metres > 0")
+    most = go_cfg.road_max_anchors
+    if most is not None and (isinstance(most, bool) or not isinstance(most, int) or most < 0):
+        raise ULocError(f"go.road_max_anchors={most}: a number of anchors >= 0, or null")
     learned_frame = None if learned_path is None else common.read_predictions(str(learned_path), "learned")
     dm = common.build_datamodule(cfg.data)
     if not hasattr(dm, "site"):
@@ -133,12 +141,12 @@ def baseline(cfg):
         raise ULocError(f"data={dm.name}: no site.yaml next to the label folders of {dm.root}")
     label_in_l = getattr(dm, "label_source", "gndtruth") == "slamprior"
     extra: dict[str, float] = {}
-    needs_ground = method == "go" and (go_cfg.sigma_height is not None or go_cfg.map_start is not None)
+    needs_ground = method == "go" and any(v is not None for v in (go_cfg.sigma_height, go_cfg.map_start, road))
     needs_train = which == "calibrated" or needs_ground or ranging is not None
     train = dm.drop_holdout(dm.load_sequences("train")) if needs_train else []
     if needs_train and not train:
         what = ("anchors=calibrated" if which == "calibrated" else "ranging.model=power" if ranging is not None
-                else "go.sigma_height / go.map_start")
+                else "go.sigma_height / go.map_start / go.sigma_road")
         raise ULocError(f"{what} needs training sequences (data.train)")
     train_pos = np.concatenate([s.pos[:, list(dm.tag_index)] for s in train]) if train else None
     if which == "surveyed":
@@ -166,7 +174,12 @@ def baseline(cfg):
 
     # the training positions in the anchors' frame (G for surveyed anchors)
     train_in_a = None if train_pos is None else dm.label_to_g(site)(train_pos) if which == "surveyed" else train_pos
-    ground = GroundMap(train_in_a.reshape(-1, 3)) if needs_ground else None  # the prior map's terrain
+    directions = None  # the training drives' own directions, in the anchors' frame, for go.sigma_road
+    if needs_ground and road is not None:
+        to_a = dm.label_to_g(site) if which == "surveyed" else (lambda p: p)
+        directions = np.concatenate([path_directions(to_a(s.pos[:, list(dm.tag_index)]), s.t) for s in train])
+    # the prior map's terrain (and paths)
+    ground = GroundMap(train_in_a.reshape(-1, 3), directions=directions) if needs_ground else None
     model = None if ranging is None else _fit_ranging(cfg, dm, train, train_in_a, anchors, scale, offset)
     if model is not None:  # the model's sigmas are relative to a typical range's: ranging.sigma_typical
         go_cfg = replace(go_cfg, sigma_range=float(cfg.ranging.sigma_typical))
