@@ -58,8 +58,9 @@ go:
                       # spatial hold-out (docs/experiments.md, Idea 8)
   learned_jump_window: 80
   sigma_road: null    # m: at the steps at which no tag hears more than road_max_anchors anchors (null: at every
-                      # step), tie each tag's xy to the nearest training position within road_near m (the
-                      # prior map's roads; null: off)
+                      # step), tie each tag's distance across the prior map's path: from the nearest training
+                      # position within road_near m, along that drive's normal (null: off); 1 gained 0.04 m on the spatial hold-out and nothing on
+                      # the test sequences, 0.3 failed there (docs/experiments.md, Idea 9)
   road_near: 5.0
   road_max_anchors: 2
 # a range-error model from the training data's power readings (uloc.baselines.ranging; null: off):
