@@ -257,6 +257,11 @@ def _learned_sigma(cfg: GOConfig, learned_sigma):
     return cfg.sigma_learned if learned_sigma is None else np.asarray(learned_sigma, float)[..., None]
 
 
+def _few_anchors(ranges, most: int) -> np.ndarray:
+    """(T,): the steps at which no tag hears more than ``most`` anchors."""
+    return (ranges > 0).sum(axis=-1).max(axis=1) <= most
+
+
 def solve_window(t, ranges, anchors, x0, scale, offset, cfg: GOConfig, ground=None, learned=None,
                  rel_sigma=None, learned_sigma=None):
     T, n_tags = ranges.shape[:2]
@@ -272,11 +277,10 @@ def solve_window(t, ranges, anchors, x0, scale, offset, cfg: GOConfig, ground=No
     sigma_learned = _learned_sigma(cfg, learned_sigma)
     learned_on = None  # (T, 1): the steps that get the learned prior (the ranges heard are fixed)
     if learned is not None and cfg.learned_max_anchors is not None:
-        learned_on = ((ranges > 0).sum(axis=-1).max(axis=1) <= cfg.learned_max_anchors)[:, None]
+        learned_on = _few_anchors(ranges, cfg.learned_max_anchors)[:, None]
     road_on = None  # (T,): the steps that get the road prior
     if cfg.sigma_road is not None:
-        road_on = np.ones(T, bool) if cfg.road_max_anchors is None else \
-            (ranges > 0).sum(axis=-1).max(axis=1) <= cfg.road_max_anchors
+        road_on = np.ones(T, bool) if cfg.road_max_anchors is None else _few_anchors(ranges, cfg.road_max_anchors)
     for i in range(rounds + gate_rounds):
         P = x.reshape(T, n_tags, 3)
         r = _range_residuals(P, ranges, anchors, scale, offset, sigma)

@@ -175,9 +175,9 @@ def baseline(cfg):
     # the training positions in the anchors' frame (G for surveyed anchors)
     train_in_a = None if train_pos is None else dm.label_to_g(site)(train_pos) if which == "surveyed" else train_pos
     directions = None  # the training drives' own directions, in the anchors' frame, for go.sigma_road
-    if needs_ground and road is not None:
-        to_a = dm.label_to_g(site) if which == "surveyed" else (lambda p: p)
-        directions = np.concatenate([path_directions(to_a(s.pos[:, list(dm.tag_index)]), s.t) for s in train])
+    if needs_ground and road is not None:  # per sequence: a drive's direction ends where it does
+        per_seq = np.split(train_in_a, np.cumsum([len(s) for s in train])[:-1])
+        directions = np.concatenate([path_directions(p, s.t) for p, s in zip(per_seq, train, strict=True)])
     # the prior map's terrain (and paths)
     ground = GroundMap(train_in_a.reshape(-1, 3), directions=directions) if needs_ground else None
     model = None if ranging is None else _fit_ranging(cfg, dm, train, train_in_a, anchors, scale, offset)
