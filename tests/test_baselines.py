@@ -149,6 +149,42 @@ def test_road_prior_holds_a_one_anchor_stretch_to_the_mapped_path():
         graph_optimize(t, ranges, anchors, init, cfg=GOConfig(sigma_road=1.0))
 
 
+def test_time_based_motion_priors_hold_a_drive_through_missing_rows():
+    # a straight drive at 7 m/s; for 10 s one anchor is heard and one row a second is kept (MCD
+    # keeps no row without a range), and the learner there is 2 s behind. Per step (motion_dt
+    # "step") the velocity may change by sigma_acc * 1 s between two rows and the learner's pull
+    # holds the path back; per second ("time") the motion priors span the missing rows
+    T, dt = 400, 0.05
+    t = np.arange(T) * dt
+    mid = np.c_[7.0 * t, np.zeros(T), np.zeros(T)]
+    pos = np.stack([mid + [0, 0.4, 0], mid - [0, 0.4, 0]], 1)
+    anchors = np.array([[0.0, 30, 3], [60, -30, 3], [120, 30, 3], [140, -30, 3]])
+    rng = np.random.default_rng(0)
+    ranges = np.linalg.norm(pos[:, :, None] - anchors[None, None], axis=-1) + rng.normal(0, 0.03, (T, 2, 4))
+    ranges[120:320, :, 1:] = 0.0
+    learned = pos + rng.normal(0, 0.3, pos.shape)
+    learned[120:320] = pos[80:280]
+    keep = np.ones(T, bool)
+    keep[120:320] = False
+    keep[120:320:20] = True
+    t, ranges, pos, learned = t[keep], ranges[keep], pos[keep], learned[keep]
+    init = np.stack([multilaterate(ranges[:, k], anchors)[0] for k in range(2)], 1)
+    stretch = (t >= 6.0) & (t < 16.0)
+    cfg = GOConfig(sigma_range=0.03, sigma_speed=0.5, sigma_learned=0.1, learned_max_anchors=2)
+    per_step = graph_optimize(t, ranges, anchors, init, cfg=cfg, learned=learned)
+    per_second = graph_optimize(t, ranges, anchors, init, cfg=replace(cfg, motion_dt="time"), learned=learned)
+    e_step, e_time = rmse_mid(per_step[stretch], pos[stretch]), rmse_mid(per_second[stretch], pos[stretch])
+    assert e_time < 0.3 * e_step, (e_time, e_step)  # 3.5 m -> 0.4 m
+    # where no row is missing the two are the same priors
+    dense = slice(0, 100)
+    a = graph_optimize(t[dense], ranges[dense], anchors, init[dense], cfg=cfg, learned=learned[dense])
+    b = graph_optimize(t[dense], ranges[dense], anchors, init[dense], cfg=replace(cfg, motion_dt="time"),
+                       learned=learned[dense])
+    np.testing.assert_allclose(a, b, atol=0.01)
+    with pytest.raises(ValueError, match="motion_dt"):
+        graph_optimize(t[dense], ranges[dense], anchors, init[dense], cfg=GOConfig(motion_dt="seconds"))
+
+
 def test_learned_prior_fills_a_few_anchor_stretch_and_yields_to_the_ranges():
     _, anchors, t, pos, ranges = simulate(rows=800, seed=4)
     heard = (ranges > 0).any(1).sum(0)
@@ -644,6 +680,8 @@ def test_baseline_go_with_a_learned_prior_is_tagged_and_checked(tmp_path, gru_fi
            "go.sigma_road=0: a distance": ["go.sigma_road=0"],
            "go.road_near=-1: a distance": ["go.road_near=-1"],
            "go.road_max_anchors=1.5: a number of anchors": ["go.road_max_anchors=1.5"],
+           "go.motion_dt=seconds: choose step or time": ["go.motion_dt=seconds"],
+           "go.learned_max_anchors=-1: a number of anchors": [f"learned={learned}", "go.learned_max_anchors=-1"],
            "not found": [f"learned={tmp_path / 'nope.csv'}"]}
     for message, overrides in bad.items():
         with pytest.raises(ULocError, match=message):

@@ -4,8 +4,9 @@ Unknowns: both tags' positions at every 50 ms step. Factors: range residuals to 
 (robust: Huber or Cauchy weights by iteratively reweighted least squares, applied to the range
 factors only, so NLOS outliers lose weight while the motion prior and the lever stay quadratic),
 the fixed lever between the tags, and a constant-velocity motion prior (second differences
-scaled by the step times). Each reweighted problem is solved with
-``scipy.optimize.least_squares`` (trf, sparse Jacobian, lsmr) over sliding windows of ``window``
+scaled by the step times; weighted per step or per second, ``GOConfig.motion_dt``). Each
+reweighted problem is solved with ``scipy.optimize.least_squares`` (trf, sparse Jacobian, lsmr)
+over sliding windows of ``window``
 steps overlapping by ``overlap``: each window is small and well conditioned, memory and time stay
 linear in the sequence length, and the motion prior's correlation length (seconds) is far
 shorter than a window, so little is lost against a full-batch solve. Residuals are whitened by
@@ -109,6 +110,17 @@ class GOConfig:
     sigma_road: float | None = None
     road_near: float = 5.0
     road_max_anchors: int | None = 2
+    # how the motion priors (zero velocity, constant velocity) weigh a step: "step", each step
+    # the same whatever its duration (the factors above are per step); "time", as a
+    # continuous-time prior (white-noise acceleration, and the zero-velocity prior's integral
+    # of the squared speed), whose factor between two steps dt apart is the step one's times
+    # sqrt(dt / the sequence's median step). Where every bin is heard (50 ms on MCD) the two
+    # are the same; where bins go missing (MCD keeps no row without a range: on its few-anchor
+    # stretches, 1-4 rows a second, up to 1.8 s apart) "step" lets the velocity change by
+    # sigma_acc * dt between two rows dt apart (at 1.8 s 6x the sigma of the time-based prior,
+    # sigma_acc * sqrt(dt * 50 ms)), and weighs the zero-velocity prior over those 1.8 s as much
+    # as over one 50 ms bin, so there a learner's pull or a wrong range bends the path cheaply
+    motion_dt: str = "step"
 
 
 def robust_weights(r: np.ndarray, loss: str, c: float) -> np.ndarray:
@@ -177,9 +189,23 @@ def smooth_learned(learned: np.ndarray, half_width: int) -> np.ndarray:
     return out
 
 
+def _motion_weights(t, cfg: GOConfig, dt_typical=None):
+    """The motion priors' factors' weights (``GOConfig.motion_dt``): per step pair (T - 1,) for the
+    zero-velocity prior and per step triple (T - 2,) for the constant-velocity prior; 1 with
+    "step", sqrt(duration / dt_typical) with "time" (dt_typical None: this window's median step)."""
+    dt = np.diff(t)
+    if cfg.motion_dt == "step" or len(dt) == 0:
+        return np.ones(len(dt)), np.ones(max(len(dt) - 1, 0))
+    if cfg.motion_dt != "time":
+        raise ValueError(f"go.motion_dt must be step|time, got {cfg.motion_dt!r}")
+    ref = float(np.median(dt)) if dt_typical is None else float(dt_typical)
+    return np.sqrt(dt / ref), np.sqrt(0.5 * (dt[:-1] + dt[1:]) / ref)
+
+
 def _residuals(x, t, ranges, anchors, scale, offset, cfg: GOConfig, n_tags: int, sqrt_w, z_ground=None,
-               learned=None, sqrt_w_learned=None, sigma=None, sigma_learned=None, xy_road=None):
+               learned=None, sqrt_w_learned=None, sigma=None, sigma_learned=None, xy_road=None, motion=None):
     T = len(t)
+    w_speed, w_acc = _motion_weights(t, cfg) if motion is None else motion
     P = x.reshape(T, n_tags, 3)
     sigma = cfg.sigma_range if sigma is None else sigma
     res = [_range_residuals(P, ranges, anchors, scale, offset, sigma) * sqrt_w]
@@ -193,7 +219,7 @@ def _residuals(x, t, ranges, anchors, scale, offset, cfg: GOConfig, n_tags: int,
         across = np.sum((P[..., :2] - np.nan_to_num(q)) * np.nan_to_num(n), axis=-1)  # 0 where n is NaN
         res.append((across / cfg.sigma_road).ravel())
     if cfg.sigma_speed is not None and T >= 2:
-        res.append(((P[1:] - P[:-1]) / np.diff(t)[:, None, None] / cfg.sigma_speed).ravel())
+        res.append(((P[1:] - P[:-1]) / np.diff(t)[:, None, None] / cfg.sigma_speed * w_speed[:, None, None]).ravel())
     if n_tags == 2 and cfg.lever is not None:
         res.append((np.linalg.norm(P[:, 0] - P[:, 1], axis=-1) - cfg.lever) / cfg.sigma_lever)
     if T >= 3:
@@ -201,7 +227,7 @@ def _residuals(x, t, ranges, anchors, scale, offset, cfg: GOConfig, n_tags: int,
         v1 = (P[1:-1] - P[:-2]) / dt[:-1, None, None]
         v2 = (P[2:] - P[1:-1]) / dt[1:, None, None]
         acc = (v2 - v1) / (0.5 * (dt[:-1] + dt[1:]))[:, None, None]
-        res.append((acc / cfg.sigma_acc).ravel())
+        res.append((acc / cfg.sigma_acc * w_acc[:, None, None]).ravel())
     return np.concatenate(res)
 
 
@@ -263,13 +289,16 @@ def _few_anchors(ranges, most: int) -> np.ndarray:
 
 
 def solve_window(t, ranges, anchors, x0, scale, offset, cfg: GOConfig, ground=None, learned=None,
-                 rel_sigma=None, learned_sigma=None):
+                 rel_sigma=None, learned_sigma=None, dt_typical=None):
+    """One window's tag positions (T, tags, 3); ``dt_typical``: the sequence's median step (s), for
+    ``cfg.motion_dt`` "time" (None: this window's)."""
     T, n_tags = ranges.shape[:2]
     if (cfg.sigma_height is not None or cfg.sigma_road is not None) and ground is None:
         raise ValueError("go.sigma_height and go.sigma_road need the training positions (ground map)")
     if (cfg.sigma_learned is None) != (learned is None):
         raise ValueError("go.sigma_learned and the learned positions go together")
     sparsity = _sparsity(T, ranges, n_tags, cfg)
+    motion = _motion_weights(t, cfg, dt_typical)
     x = x0.ravel().astype(float)
     rounds = 1 if cfg.loss == "linear" and cfg.sigma_height is None else cfg.irls_iters
     gate_rounds = 0 if cfg.outlier_gate is None else cfg.gate_iters
@@ -305,7 +334,7 @@ def solve_window(t, ranges, anchors, x0, scale, offset, cfg: GOConfig, ground=No
         x = least_squares(
             _residuals, x,
             args=(t, ranges, anchors, scale, offset, cfg, n_tags, sqrt_w, z_ground, learned, sqrt_w_learned,
-                  sigma, sigma_learned, xy_road),
+                  sigma, sigma_learned, xy_road, motion),
             jac_sparsity=sparsity, method="trf", tr_solver="lsmr", max_nfev=cfg.max_nfev, x_scale="jac",
         ).x
     return x.reshape(T, n_tags, 3)
@@ -320,7 +349,7 @@ def _gated_cost(X, ranges, anchors, scale, offset, cfg: GOConfig) -> float:
 
 
 def _map_start(X, t, ranges, anchors, init, alternatives, scale, offset, cfg: GOConfig, ground, learned=None,
-               rel_sigma=None, learned_sigma=None):
+               rel_sigma=None, learned_sigma=None, dt_typical=None):
     """X, or the on-map solution from an alternative start that explains the ranges at least as
     well when X lies off the map (see ``GOConfig.map_start``); init, alternatives: this window's
     first start and further starts, (T, tags, 3) each."""
@@ -331,7 +360,8 @@ def _map_start(X, t, ranges, anchors, init, alternatives, scale, offset, cfg: GO
     for start in alternatives:
         if np.array_equal(start, init):
             continue  # mostly: without an anchor this window does not hear; adds nothing
-        Y = solve_window(t, ranges, anchors, start, scale, offset, cfg, ground, learned, rel_sigma, learned_sigma)
+        Y = solve_window(t, ranges, anchors, start, scale, offset, cfg, ground, learned, rel_sigma, learned_sigma,
+                         dt_typical)
         if off(Y) <= cfg.map_near:
             cost = _gated_cost(Y, ranges, anchors, scale, offset, cfg)
             if cost <= best_cost:
@@ -372,6 +402,7 @@ def graph_optimize(t, ranges, anchors, init, scale=None, offset=None, cfg: GOCon
     if learned is not None and cfg.learned_jump is not None:  # without the learner's jumps
         learned = gate_learned(learned, cfg)
     out = init.astype(float).copy()
+    dt_typical = float(np.median(np.diff(t))) if T >= 2 else None  # for cfg.motion_dt "time"
     step = max(cfg.window - cfg.overlap, 1)
     starts = list(range(0, max(T - cfg.overlap, 1), step))
     for i, s in enumerate(starts):
@@ -379,10 +410,11 @@ def graph_optimize(t, ranges, anchors, init, scale=None, offset=None, cfg: GOCon
         prior = None if learned is None else learned[s:e]
         rel = None if rel_sigma is None else rel_sigma[s:e]
         sig = None if learned_sigma is None else learned_sigma[s:e]
-        X = solve_window(t[s:e], ranges[s:e], anchors, out[s:e], scale, offset, cfg, ground, prior, rel, sig)
+        X = solve_window(t[s:e], ranges[s:e], anchors, out[s:e], scale, offset, cfg, ground, prior, rel, sig,
+                         dt_typical)
         if cfg.map_start is not None and alternatives:
             X = _map_start(X, t[s:e], ranges[s:e], anchors, init[s:e], [a[s:e] for a in alternatives],
-                           scale, offset, cfg, ground, prior, rel, sig)
+                           scale, offset, cfg, ground, prior, rel, sig, dt_typical)
         out[s:e] = X
         if progress is not None:
             progress(i + 1, len(starts))

@@ -96,6 +96,8 @@ def baseline(cfg):
     go_cfg = GOConfig(**{f.name: cfg.go[f.name] for f in fields(GOConfig) if f.name in cfg.go})
     if method == "go" and go_cfg.init_gaps not in ("hold", "interpolate"):
         raise ULocError(f"go.init_gaps={go_cfg.init_gaps}: choose hold or interpolate")
+    if method == "go" and go_cfg.motion_dt not in ("step", "time"):
+        raise ULocError(f"go.motion_dt={go_cfg.motion_dt}: choose step or time")
     if go_cfg.learned_smooth is not None and (not isinstance(go_cfg.learned_smooth, int) or go_cfg.learned_smooth < 0):
         raise ULocError(f"go.learned_smooth={go_cfg.learned_smooth}: a number of steps >= 0, or null")
     if method == "go" and go_cfg.map_start is not None and go_cfg.outlier_gate is None:
@@ -127,9 +129,10 @@ def baseline(cfg):
         raise ULocError(f"go.sigma_road={road}: a distance in metres > 0, or null")
     if not _positive(go_cfg.road_near):
         raise ULocError(f"go.road_near={go_cfg.road_near}: a distance in metres > 0")
-    most = go_cfg.road_max_anchors
-    if most is not None and (isinstance(most, bool) or not isinstance(most, int) or most < 0):
-        raise ULocError(f"go.road_max_anchors={most}: a number of anchors >= 0, or null")
+    for name in ("learned_max_anchors", "road_max_anchors"):
+        most = getattr(go_cfg, name)
+        if most is not None and (isinstance(most, bool) or not isinstance(most, int) or most < 0):
+            raise ULocError(f"go.{name}={most}: a number of anchors >= 0, or null")
     learned_frame = None if learned_path is None else common.read_predictions(str(learned_path), "learned")
     dm = common.build_datamodule(cfg.data)
     if not hasattr(dm, "site"):
