@@ -65,7 +65,7 @@ go:
   road_max_anchors: 2
   motion_dt: step     # step | time: the motion priors per step, or per second as continuous-time priors (a
                       # factor between two rows dt apart weighs sqrt(dt / the median step)); the same where no
-                      # bin is missing. time took the hybrid on the spatial hold-out from 1.593 to 1.136 m
+                      # bin is missing. time took the hybrid on the spatial hold-out from 1.593 to 1.180 m
                       # (docs/experiments.md, Idea 10); the default stays step, as GO's recorded tables were run with it
 # a range-error model from the training data's power readings (uloc.baselines.ranging; null: off):
 # per bin of first-path power (fps) and total - first-path power, the training ranges' median error
