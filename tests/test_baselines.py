@@ -586,6 +586,25 @@ def test_a_failed_worker_pool_falls_back_to_this_process(monkeypatch, caplog):
     assert "solving 2 sequence(s) in this process" in caplog.text
 
 
+def test_sequences_solved_in_this_process_use_one_blas_thread(monkeypatch):
+    """n_jobs=1 (and the fallback above) solves with BLAS on one thread, like the workers, and
+    gives the process its threads back afterwards."""
+    import threadpoolctl
+
+    from uloc.baselines import estimate as est
+
+    blas = lambda: [p["num_threads"] for p in threadpoolctl.threadpool_info() if p["user_api"] == "blas"]  # noqa: E731
+    seen = []
+    monkeypatch.setattr(est, "estimate", lambda *a, **k: seen.append(blas()) or np.zeros(1))
+    with threadpoolctl.threadpool_limits(2, user_api="blas"):
+        before = blas()
+        got = est.estimate_all({"a": ((), {}), "b": ((), {})}, 1)
+        assert blas() == before
+    assert list(got) == ["a", "b"] and seen and all(n == [1] * len(before) for n in seen)
+    if before and max(before) > 1:  # a BLAS that threads at all: the limit did something
+        assert seen[0] != before
+
+
 def _uloc_ok(cwd, *args):
     res = run_cli(list(args), cwd, timeout=600)
     assert res.returncode == 0, res.stderr[-3000:]

@@ -93,13 +93,24 @@ def _stop(pool: ProcessPoolExecutor) -> None:
         proc.terminate()
 
 
+def _in_process(jobs: dict[str, tuple[tuple, dict]]) -> dict[str, np.ndarray]:
+    """The jobs solved one after another in this process, its BLAS on one thread as in the
+    workers (restored after). GO's BLAS calls are on one window's vectors, too small to share out,
+    and OpenBLAS's threads wait for each other actively: measured on a 2-core EPYC, one ntu_day_10
+    window took 28 s on two threads against 10 s on one while another job held the other core,
+    and 12-13 s against 10-12 s on an idle machine (a run with n_jobs=1 beside a fit took 62 min
+    where two worker processes take 8-11)."""
+    with threadpoolctl.threadpool_limits(1):
+        return {name: estimate(*args, **kwargs) for name, (args, kwargs) in jobs.items()}
+
+
 def estimate_all(jobs: dict[str, tuple[tuple, dict]], n_jobs: int) -> dict[str, np.ndarray]:
     """``estimate(*args, **kwargs)`` for each named job (a sequence), in ``n_jobs`` spawned worker
     processes (1, or a single job: in this process, with a bar over each sequence's windows; more:
     a bar over the sequences, and one line per sequence as it finishes)."""
     n_jobs = max(1, min(int(n_jobs), len(jobs)))
     if n_jobs == 1:
-        return {name: estimate(*args, **kwargs) for name, (args, kwargs) in jobs.items()}
+        return _in_process(jobs)
     out = {}
     try:
         # spawn, not fork: the parent has torch (and its thread pools) loaded, which fork does not copy safely
@@ -120,10 +131,8 @@ def estimate_all(jobs: dict[str, tuple[tuple, dict]], n_jobs: int) -> dict[str, 
                     _stop(pool)
                 raise
     except BrokenProcessPool as exc:  # a worker died (memory, or a main module it cannot import)
-        left = [name for name in jobs if name not in out]
+        left = {name: job for name, job in jobs.items() if name not in out}
         log.warning("baseline: the worker processes failed (%s); solving %d sequence(s) in this process",
                     exc, len(left))
-        for name in left:
-            args, kwargs = jobs[name]
-            out[name] = estimate(*args, **kwargs)
+        out.update(_in_process(left))
     return {name: out[name] for name in jobs}
