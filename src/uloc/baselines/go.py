@@ -202,12 +202,14 @@ def _motion_weights(t, cfg: GOConfig, dt_typical=None):
     return np.sqrt(dt / ref), np.sqrt(0.5 * (dt[:-1] + dt[1:]) / ref)
 
 
-def _residuals(x, t, ranges, anchors, scale, offset, cfg: GOConfig, n_tags: int, sqrt_w, z_ground=None,
-               learned=None, sqrt_w_learned=None, sigma=None, sigma_learned=None, xy_road=None, motion=None):
+def _residuals(x, t, ranges, anchors, scale, offset, cfg: GOConfig, n_tags: int, sqrt_w, z_ground, learned,
+               sqrt_w_learned, sigma, sigma_learned, xy_road, motion):
+    """The whitened residuals of one window (``least_squares``'s function); ``motion``: the motion
+    priors' weights (:func:`_motion_weights`), computed once per window."""
     T = len(t)
-    w_speed, w_acc = _motion_weights(t, cfg) if motion is None else motion
+    w_speed, w_acc = motion
+    dt = np.diff(t)
     P = x.reshape(T, n_tags, 3)
-    sigma = cfg.sigma_range if sigma is None else sigma
     res = [_range_residuals(P, ranges, anchors, scale, offset, sigma) * sqrt_w]
     if z_ground is not None:  # no factor (a zero residual) where the map has no ground height
         on_map = np.isfinite(z_ground)
@@ -219,11 +221,10 @@ def _residuals(x, t, ranges, anchors, scale, offset, cfg: GOConfig, n_tags: int,
         across = np.sum((P[..., :2] - np.nan_to_num(q)) * np.nan_to_num(n), axis=-1)  # 0 where n is NaN
         res.append((across / cfg.sigma_road).ravel())
     if cfg.sigma_speed is not None and T >= 2:
-        res.append(((P[1:] - P[:-1]) / np.diff(t)[:, None, None] / cfg.sigma_speed * w_speed[:, None, None]).ravel())
+        res.append(((P[1:] - P[:-1]) / dt[:, None, None] / cfg.sigma_speed * w_speed[:, None, None]).ravel())
     if n_tags == 2 and cfg.lever is not None:
         res.append((np.linalg.norm(P[:, 0] - P[:, 1], axis=-1) - cfg.lever) / cfg.sigma_lever)
     if T >= 3:
-        dt = np.diff(t)
         v1 = (P[1:-1] - P[:-2]) / dt[:-1, None, None]
         v2 = (P[2:] - P[1:-1]) / dt[1:, None, None]
         acc = (v2 - v1) / (0.5 * (dt[:-1] + dt[1:]))[:, None, None]

@@ -84,7 +84,7 @@ def _fit_ranging(cfg, dm, train, positions, anchors, scale, offset) -> RangeMode
 
 def baseline(cfg):
     common.quiet_known_warnings()
-    common.set_threads()  # the in-process solve's BLAS threads (the workers run one each)
+    common.set_threads()  # torch and BLAS outside the solves (which run BLAS on one thread: estimate_all)
     method, which = str(cfg.method), str(cfg.anchors)
     ranging = cfg.ranging.model
     if method not in METHODS:
