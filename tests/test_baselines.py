@@ -25,6 +25,7 @@ from uloc.baselines.go import (
     learned_sigma_from_head,
     path_directions,
     smooth_learned,
+    solve_window,
 )
 from uloc.baselines.ranging import fit_range_model
 from uloc.data.sim import SimConfig, sim_anchors, sim_sequence
@@ -183,6 +184,36 @@ def test_time_based_motion_priors_hold_a_drive_through_missing_rows():
     np.testing.assert_allclose(a, b, atol=0.01)
     with pytest.raises(ValueError, match="motion_dt"):
         graph_optimize(t[dense], ranges[dense], anchors, init[dense], cfg=GOConfig(motion_dt="seconds"))
+
+
+def test_stitch_prior_starts_each_window_where_the_last_one_ended():
+    # a straight drive at 7 m/s, one anchor heard from step 90 on; there GO's start (a held
+    # multilateration fix) is 45 m off and the learner 25 m ahead. Each window re-solving its
+    # overlap freely settles elsewhere than the one before and the stitch jumps; tied to the
+    # previous solution at its first two steps, each window goes on from it
+    T, dt = 600, 0.05
+    t = np.arange(T) * dt
+    mid = np.c_[7.0 * t, np.zeros(T), np.zeros(T)]
+    pos = np.stack([mid + [0, 0.4, 0], mid - [0, 0.4, 0]], 1)
+    anchors = np.array([[0.0, 30, 3], [60, -30, 3], [120, 30, 3], [140, -30, 3], [200, 30, 3]])
+    rng = np.random.default_rng(0)
+    ranges = np.linalg.norm(pos[:, :, None] - anchors[None, None], axis=-1) + rng.normal(0, 0.03, (T, 2, 5))
+    ranges[90:, :, 1:] = 0.0
+    init = np.stack([multilaterate(ranges[:, k], anchors)[0] for k in range(2)], 1)
+    init[90:] = pos[90] + [40, 20, 0]
+    learned = np.full(pos.shape, np.nan)
+    learned[90:] = pos[90:] + [25, 0, 0]
+    cfg = GOConfig(sigma_range=0.03, window=100, overlap=20, motion_dt="time", sigma_speed=0.5, sigma_learned=0.1,
+                   learned_max_anchors=2)
+    free = graph_optimize(t, ranges, anchors, init, cfg=cfg, learned=learned)
+    tied = graph_optimize(t, ranges, anchors, init, cfg=replace(cfg, sigma_stitch=0.1), learned=learned)
+    step = lambda X: np.linalg.norm(np.diff(X.mean(1), axis=0), axis=1)  # noqa: E731  (the truth: 0.35 m)
+    assert step(free).max() > 10 and step(tied).max() < 2.5, (step(free).max(), step(tied).max())  # 11.7 -> 1.9
+    assert rmse_mid(tied, pos) < 0.5 * rmse_mid(free, pos)  # 5.0 -> 1.6 m
+    # the first window has no previous one: the same either way
+    np.testing.assert_array_equal(free[:80], tied[:80])
+    with pytest.raises(ValueError, match="sigma_stitch"):
+        solve_window(t[:10], ranges[:10], anchors, init[:10], np.ones(5), np.zeros(5), GOConfig(), stitch=init[:2])
 
 
 def test_learned_prior_fills_a_few_anchor_stretch_and_yields_to_the_ranges():
@@ -700,6 +731,7 @@ def test_baseline_go_with_a_learned_prior_is_tagged_and_checked(tmp_path, gru_fi
            "go.road_near=-1: a distance": ["go.road_near=-1"],
            "go.road_max_anchors=1.5: a number of anchors": ["go.road_max_anchors=1.5"],
            "go.motion_dt=seconds: choose step or time": ["go.motion_dt=seconds"],
+           "go.sigma_stitch=0: a distance": ["go.sigma_stitch=0"],
            "go.learned_max_anchors=-1: a number of anchors": [f"learned={learned}", "go.learned_max_anchors=-1"],
            "not found": [f"learned={tmp_path / 'nope.csv'}"]}
     for message, overrides in bad.items():

@@ -121,6 +121,13 @@ class GOConfig:
     # sigma_acc * sqrt(dt * 50 ms)), and weighs the zero-velocity prior over those 1.8 s as much
     # as over one 50 ms bin, so there a learner's pull or a wrong range bends the path cheaply
     motion_dt: str = "step"
+    # stitch prior (None: off): each window after the first starts where the previous one's
+    # solution is: its first two steps (a position and a velocity) tied to that solution, sigma_stitch
+    # m. Without it each window re-solves its overlap freely, and where few anchors are heard two
+    # windows can settle on different solutions, which the stitch turns into a jump of metres (on
+    # MCD nearly every jump of GO's track of more than 15 m/s above the vehicle's was at a window's
+    # first step)
+    sigma_stitch: float | None = None
 
 
 def robust_weights(r: np.ndarray, loss: str, c: float) -> np.ndarray:
@@ -203,9 +210,10 @@ def _motion_weights(t, cfg: GOConfig, dt_typical=None):
 
 
 def _residuals(x, t, ranges, anchors, scale, offset, cfg: GOConfig, n_tags: int, sqrt_w, z_ground, learned,
-               sqrt_w_learned, sigma, sigma_learned, xy_road, motion):
+               sqrt_w_learned, sigma, sigma_learned, xy_road, motion, stitch):
     """The whitened residuals of one window (``least_squares``'s function); ``motion``: the motion
-    priors' weights (:func:`_motion_weights`), computed once per window."""
+    priors' weights (:func:`_motion_weights`), computed once per window; ``stitch``: the previous
+    window's solution at this one's first steps (``GOConfig.sigma_stitch``), or None."""
     T = len(t)
     w_speed, w_acc = motion
     dt = np.diff(t)
@@ -229,6 +237,8 @@ def _residuals(x, t, ranges, anchors, scale, offset, cfg: GOConfig, n_tags: int,
         v2 = (P[2:] - P[1:-1]) / dt[1:, None, None]
         acc = (v2 - v1) / (0.5 * (dt[:-1] + dt[1:]))[:, None, None]
         res.append((acc / cfg.sigma_acc * w_acc[:, None, None]).ravel())
+    if stitch is not None:
+        res.append(((P[: len(stitch)] - stitch) / cfg.sigma_stitch).ravel())
     return np.concatenate(res)
 
 
@@ -244,7 +254,7 @@ def _stencil_rows(rows, cols, r, T, n_tags, width):
     return r
 
 
-def _sparsity(T, ranges, n_tags, cfg: GOConfig):
+def _sparsity(T, ranges, n_tags, cfg: GOConfig, stitched: int = 0):
     rows, cols = [], []
     r = 0
     heard = np.argwhere(ranges > 0)  # (M, 3): t, tag, anchor
@@ -276,6 +286,10 @@ def _sparsity(T, ranges, n_tags, cfg: GOConfig):
             r += 1
     if T >= 3:  # second differences (acceleration)
         r = _stencil_rows(rows, cols, r, T, n_tags, width=3)
+    if stitched:  # one row per (first steps, tag, axis)
+        cols += list(range(stitched * n_tags * 3))
+        rows += list(range(r, r + stitched * n_tags * 3))
+        r += stitched * n_tags * 3
     return sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(r, T * n_tags * 3))
 
 
@@ -290,15 +304,18 @@ def _few_anchors(ranges, most: int) -> np.ndarray:
 
 
 def solve_window(t, ranges, anchors, x0, scale, offset, cfg: GOConfig, ground=None, learned=None,
-                 rel_sigma=None, learned_sigma=None, dt_typical=None):
+                 rel_sigma=None, learned_sigma=None, dt_typical=None, stitch=None):
     """One window's tag positions (T, tags, 3); ``dt_typical``: the sequence's median step (s), for
-    ``cfg.motion_dt`` "time" (None: this window's)."""
+    ``cfg.motion_dt`` "time" (None: this window's); ``stitch``: the previous window's solution at
+    this one's first steps (k, tags, 3), for ``cfg.sigma_stitch`` (None: no tie)."""
     T, n_tags = ranges.shape[:2]
     if (cfg.sigma_height is not None or cfg.sigma_road is not None) and ground is None:
         raise ValueError("go.sigma_height and go.sigma_road need the training positions (ground map)")
     if (cfg.sigma_learned is None) != (learned is None):
         raise ValueError("go.sigma_learned and the learned positions go together")
-    sparsity = _sparsity(T, ranges, n_tags, cfg)
+    if stitch is not None and cfg.sigma_stitch is None:
+        raise ValueError("the stitch positions need go.sigma_stitch (their sigma)")
+    sparsity = _sparsity(T, ranges, n_tags, cfg, 0 if stitch is None else len(stitch))
     motion = _motion_weights(t, cfg, dt_typical)
     x = x0.ravel().astype(float)
     rounds = 1 if cfg.loss == "linear" and cfg.sigma_height is None else cfg.irls_iters
@@ -335,7 +352,7 @@ def solve_window(t, ranges, anchors, x0, scale, offset, cfg: GOConfig, ground=No
         x = least_squares(
             _residuals, x,
             args=(t, ranges, anchors, scale, offset, cfg, n_tags, sqrt_w, z_ground, learned, sqrt_w_learned,
-                  sigma, sigma_learned, xy_road, motion),
+                  sigma, sigma_learned, xy_road, motion, stitch),
             jac_sparsity=sparsity, method="trf", tr_solver="lsmr", max_nfev=cfg.max_nfev, x_scale="jac",
         ).x
     return x.reshape(T, n_tags, 3)
@@ -350,7 +367,7 @@ def _gated_cost(X, ranges, anchors, scale, offset, cfg: GOConfig) -> float:
 
 
 def _map_start(X, t, ranges, anchors, init, alternatives, scale, offset, cfg: GOConfig, ground, learned=None,
-               rel_sigma=None, learned_sigma=None, dt_typical=None):
+               rel_sigma=None, learned_sigma=None, dt_typical=None, stitch=None):
     """X, or the on-map solution from an alternative start that explains the ranges at least as
     well when X lies off the map (see ``GOConfig.map_start``); init, alternatives: this window's
     first start and further starts, (T, tags, 3) each."""
@@ -362,7 +379,7 @@ def _map_start(X, t, ranges, anchors, init, alternatives, scale, offset, cfg: GO
         if np.array_equal(start, init):
             continue  # mostly: without an anchor this window does not hear; adds nothing
         Y = solve_window(t, ranges, anchors, start, scale, offset, cfg, ground, learned, rel_sigma, learned_sigma,
-                         dt_typical)
+                         dt_typical, stitch)
         if off(Y) <= cfg.map_near:
             cost = _gated_cost(Y, ranges, anchors, scale, offset, cfg)
             if cost <= best_cost:
@@ -411,11 +428,12 @@ def graph_optimize(t, ranges, anchors, init, scale=None, offset=None, cfg: GOCon
         prior = None if learned is None else learned[s:e]
         rel = None if rel_sigma is None else rel_sigma[s:e]
         sig = None if learned_sigma is None else learned_sigma[s:e]
+        stitch = out[s:min(s + 2, e)].copy() if i > 0 and cfg.sigma_stitch is not None else None
         X = solve_window(t[s:e], ranges[s:e], anchors, out[s:e], scale, offset, cfg, ground, prior, rel, sig,
-                         dt_typical)
+                         dt_typical, stitch)
         if cfg.map_start is not None and alternatives:
             X = _map_start(X, t[s:e], ranges[s:e], anchors, init[s:e], [a[s:e] for a in alternatives],
-                           scale, offset, cfg, ground, prior, rel, sig, dt_typical)
+                           scale, offset, cfg, ground, prior, rel, sig, dt_typical, stitch)
         out[s:e] = X
         if progress is not None:
             progress(i + 1, len(starts))

@@ -67,6 +67,8 @@ go:
                       # factor between two rows dt apart weighs sqrt(dt / the median step)); the same where no
                       # bin is missing. time took the hybrid on the spatial hold-out from 1.593 to 1.180 m
                       # (docs/experiments.md, Idea 10); the default stays step, as GO's recorded tables were run with it
+  sigma_stitch: null  # m: each window after the first starts where the previous one's solution is (its first
+                      # two steps tied to it; null: off, each window re-solves its overlap freely)
 # a range-error model from the training data's power readings (uloc.baselines.ranging; null: off):
 # per bin of first-path power (fps) and total - first-path power, the training ranges' median error
 # against the labels is subtracted from the ranges, and a range's sigma is ranging.sigma_typical (in

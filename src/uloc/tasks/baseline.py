@@ -129,6 +129,9 @@ def baseline(cfg):
         raise ULocError(f"go.sigma_road={road}: a distance in metres > 0, or null")
     if not _positive(go_cfg.road_near):
         raise ULocError(f"go.road_near={go_cfg.road_near}: a distance in metres > 0")
+    stitch = go_cfg.sigma_stitch
+    if stitch is not None and not _positive(stitch):
+        raise ULocError(f"go.sigma_stitch={stitch}: a distance in metres > 0, or null")
     for name in ("learned_max_anchors", "road_max_anchors"):
         most = getattr(go_cfg, name)
         if most is not None and (isinstance(most, bool) or not isinstance(most, int) or most < 0):
