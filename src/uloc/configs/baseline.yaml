@@ -68,7 +68,9 @@ go:
                       # bin is missing. time took the hybrid on the spatial hold-out from 1.593 to 1.180 m
                       # (docs/experiments.md, Idea 10); the default stays step, as GO's recorded tables were run with it
   sigma_stitch: null  # m: each window after the first starts where the previous one's solution is (its first
-                      # two steps tied to it; null: off, each window re-solves its overlap freely)
+                      # two steps tied to it; null: off, each window re-solves its overlap freely); with
+                      # motion_dt=time, 0.1 took the hybrid on the spatial hold-out from 1.180 to 1.093 m and
+                      # 1 gained nothing (docs/experiments.md, Idea 11); off by default like motion_dt
 # a range-error model from the training data's power readings (uloc.baselines.ranging; null: off):
 # per bin of first-path power (fps) and total - first-path power, the training ranges' median error
 # against the labels is subtracted from the ranges, and a range's sigma is ranging.sigma_typical (in
