@@ -254,6 +254,13 @@ def _stencil_rows(rows, cols, r, T, n_tags, width):
     return r
 
 
+def _identity_rows(rows, cols, r, n):
+    """Appends rows r..r+n-1, row r+j touching unknown j (a prior on each of the first n unknowns)."""
+    cols += range(n)
+    rows += range(r, r + n)
+    return r + n
+
+
 def _sparsity(T, ranges, n_tags, cfg: GOConfig, stitched: int = 0):
     rows, cols = [], []
     r = 0
@@ -270,9 +277,7 @@ def _sparsity(T, ranges, n_tags, cfg: GOConfig, stitched: int = 0):
                 cols.append((t * n_tags + k) * 3 + 2)
                 r += 1
     if cfg.sigma_learned is not None:  # one row per (step, tag, axis)
-        cols += list(range(T * n_tags * 3))
-        rows += list(range(r, r + T * n_tags * 3))
-        r += T * n_tags * 3
+        r = _identity_rows(rows, cols, r, T * n_tags * 3)
     if cfg.sigma_road is not None:  # one row per (step, tag): its x and y
         cols += [j * 3 + i for j in range(T * n_tags) for i in (0, 1)]
         rows += [r + j for j in range(T * n_tags) for _ in (0, 1)]
@@ -287,9 +292,7 @@ def _sparsity(T, ranges, n_tags, cfg: GOConfig, stitched: int = 0):
     if T >= 3:  # second differences (acceleration)
         r = _stencil_rows(rows, cols, r, T, n_tags, width=3)
     if stitched:  # one row per (first steps, tag, axis)
-        cols += list(range(stitched * n_tags * 3))
-        rows += list(range(r, r + stitched * n_tags * 3))
-        r += stitched * n_tags * 3
+        r = _identity_rows(rows, cols, r, stitched * n_tags * 3)
     return sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(r, T * n_tags * 3))
 
 
