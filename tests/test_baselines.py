@@ -27,7 +27,7 @@ from uloc.baselines.go import (
     smooth_learned,
     solve_window,
 )
-from uloc.baselines.ranging import fit_range_model
+from uloc.baselines.ranging import fit_place_model, fit_range_model
 from uloc.data.sim import SimConfig, sim_anchors, sim_sequence
 
 
@@ -471,6 +471,40 @@ def test_range_model_learns_the_nlos_bias_from_power_and_go_uses_it():
         fit_range_model(pos, ranges, power, anchors, gap_edges=[6.0, 4.0])
 
 
+def test_place_model_tells_a_multipath_anchor_from_a_true_one_where_the_tag_is():
+    """A straight drive hears anchors 0 and 1 with the same weak first path and anchors 2-4 strong;
+    from x = 20 to 40 m anchor 0 reads 30-80 m long, everywhere else every range reads true. The
+    power table gives all weak ranges the mixture's spread (tens of metres); the place model gives
+    anchor 0's ranges there a spread of tens of metres and every true one about a typical
+    range's; no value off the drive, for unheard ranges or a position not solved, nor where a
+    cell has fewer than min_count ranges."""
+    rng = np.random.default_rng(0)
+    x = np.linspace(0.0, 100.0, 2000)
+    pos = np.stack([np.stack([x, y + 0 * x, 0.5 + 0 * x], -1) for y in (0.0, 0.8)], 1)  # (T, 2, 3)
+    anchors = np.array([[50.0, 40.0, 5.0], [50.0, -40.0, 5.0], [0.0, 0.0, 5.0], [100.0, 0.0, 5.0], [50, 80, 5]])
+    ranges = np.linalg.norm(pos[:, :, None] - anchors, axis=-1) + rng.normal(0, 0.1, (2000, 2, 5))
+    long = (x >= 20) & (x < 40)
+    ranges[long, :, 0] += rng.uniform(30, 80, (long.sum(), 2))
+    power = np.empty((2000, 2, 5, 2))
+    power[..., :2, :] = [-105.0, -95.0]
+    power[..., 2:, :] = [-80.0, -78.0]  # the most populated bin: a typical range
+    model = fit_range_model(pos, ranges, power, anchors)
+    weak = model.relative_sigma(np.array([-105.0, -95.0]))
+    assert weak > 20, model.table()  # the mixture's spread, for the true weak ranges too
+    place = fit_place_model(pos, ranges, power, anchors, model)
+    at = np.array([[[25.0, 0.0, 0.5]] * 2, [[75.0, 0.0, 0.5]] * 2, [[500.0, 0.0, 0.5]] * 2, [[np.nan] * 3] * 2])
+    heard = np.ones((4, 2, 5))
+    heard[1, :, 2] = 0.0
+    rel = place.relative_sigma(at, heard)
+    assert rel[0, :, 0].min() > 20 and rel[0, :, 1:].max() < 3  # multipath / true
+    assert rel[1, :, :2].max() < 3 and np.isnan(rel[1, :, 2]).all()  # true ranges / unheard
+    assert np.isnan(rel[2:]).all()  # off the drive, no position
+    assert (rel[np.isfinite(rel)] >= 1).all()  # never tighter than a typical range
+    assert fit_place_model(pos, ranges, power, anchors, model, min_count=10_000).cells() == 0
+    with pytest.raises(ValueError, match="place cell"):
+        fit_place_model(pos, ranges, power, anchors, model, cell=0.0)
+
+
 def test_multilateration_few_anchor_rule():
     anchors = np.array([[0.0, 0, 5], [50, 0, 5], [0, 50, 5], [50, 50, 8]])
     p = np.array([20.0, 10.0, 0.5])
@@ -515,8 +549,10 @@ def test_baseline_cli_writes_metrics_and_mlflow(tmp_path):
 @pytest.mark.slow
 def test_baseline_with_the_power_range_model_is_tagged_and_checked(tmp_path, capsys):
     """ranging.model=power: GO on simulated data (its fps/rss flag the NLOS ranges) fits and
-    prints the model, uses it (another result than plain GO) and is tagged go_power; an unknown
-    model is a one-line error. (The model's effect on GO: the test above.)"""
+    prints the model, uses it (another result than plain GO) and is tagged go_power; with
+    ranging.place_cell it solves again with the place sigmas (another result) and is tagged
+    go_power_place; an unknown model and bad place settings are one-line errors. (The models'
+    effects: the tests above.)"""
     from uloc.errors import ULocError
     from uloc.tasks.baseline import baseline
 
@@ -525,11 +561,24 @@ def test_baseline_with_the_power_range_model_is_tagged_and_checked(tmp_path, cap
     plain, _ = baseline(compose_cfg(tmp_path / "plain", data, "baseline"))
     assert "range model from" in capsys.readouterr().out
     assert np.isfinite(metrics["test/rmse_G"]) and metrics["test/rmse_G"] != plain["test/rmse_G"]
+    # ranging.place_cell: a second solve with the place sigmas, tagged apart
+    place, _ = baseline(compose_cfg(tmp_path / "place", [*data, "ranging.model=power", "ranging.place_cell=10",
+                                                         "ranging.place_min_count=5"], "baseline"))
+    out = capsys.readouterr().out
+    assert "place model: " in out and "solving again" in out
+    assert 0 < place["baseline/place_share"] <= 1 and place["test/rmse_G"] != metrics["test/rmse_G"]
     client = mlflow.MlflowClient(os.environ["MLFLOW_TRACKING_URI"])
     runs = client.search_runs([e.experiment_id for e in client.search_experiments()], "tags.task = 'baseline'")
-    assert {(r.data.tags["model"], r.data.tags["ranging"]) for r in runs} == {("go_power", "power"), ("go", "None")}
+    assert {(r.data.tags["model"], r.data.tags["ranging"]) for r in runs} == {
+        ("go_power", "power"), ("go", "None"), ("go_power_place", "power")}
     with pytest.raises(ULocError, match="ranging.model=nlos: choose from null, power"):
         baseline(compose_cfg(tmp_path / "bad", [*data, "ranging.model=nlos"], "baseline"))
+    for bad, message in ((["ranging.place_cell=10"], "needs method=go ranging.model=power"),
+                         (["ranging.model=power", "ranging.place_cell=0"], "ranging.place_cell=0: a cell size"),
+                         (["ranging.model=power", "ranging.place_cell=10", "ranging.place_min_count=0"],
+                          "ranging.place_min_count=0: a number")):
+        with pytest.raises(ULocError, match=message):
+            baseline(compose_cfg(tmp_path / "bad", [*data, *bad], "baseline"))
 
 
 @pytest.mark.slow

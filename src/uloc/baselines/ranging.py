@@ -17,6 +17,11 @@ heavy-tailed (a mixture of line-of-sight and multipath), and a median and a quan
 describe them without assuming a shape; two inputs leave the table small (40 bins) and every
 bin's count and values are printed with the run. Bins with fewer than ``min_count`` training
 ranges take their fps row's values, or else the global ones.
+
+``PlaceModel`` (``ranging.place_cell``) refines the power table's sigmas by where the tag is:
+per cell of the site and anchor, the training ranges' own spread (see its docstring). As the
+place of a test range is not known, the ``baseline`` task solves twice: once with the power
+table's sigmas, then with each range's place sigma at the first solution's position.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import pandas as pd
 
 
 @dataclass
@@ -76,6 +82,16 @@ class RangeModel:
         return "\n".join(lines)
 
 
+def _errors(positions, ranges, anchors, scale=None, offset=None) -> np.ndarray:
+    """(R, tags, A): range - (scale * |p - anchor| + offset), scale and offset 1 and 0 by default
+    (what GO's range factors predict); meaningless where a range is not heard."""
+    A = anchors.shape[0]
+    scale = np.ones(A) if scale is None else np.asarray(scale, float)
+    offset = np.zeros(A) if offset is None else np.asarray(offset, float)
+    dist = np.linalg.norm(positions[:, :, None, :] - anchors[None, None], axis=-1)
+    return ranges - (scale * dist + offset)
+
+
 def fit_range_model(positions: np.ndarray, ranges: np.ndarray, power: np.ndarray, anchors: np.ndarray,
                     scale: np.ndarray | None = None, offset: np.ndarray | None = None,
                     fps_edges=(-100.0, -95.0, -90.0, -85.0), gap_edges=(4.0, 6.0, 8.0, 10.0, 12.0, 15.0, 20.0),
@@ -88,14 +104,10 @@ def fit_range_model(positions: np.ndarray, ranges: np.ndarray, power: np.ndarray
     fps_edges, gap_edges = np.asarray(fps_edges, float), np.asarray(gap_edges, float)
     if np.any(np.diff(fps_edges) <= 0) or np.any(np.diff(gap_edges) <= 0):
         raise ValueError("the power bin edges must increase")
-    A = anchors.shape[0]
-    scale = np.ones(A) if scale is None else np.asarray(scale, float)
-    offset = np.zeros(A) if offset is None else np.asarray(offset, float)
     heard = ranges > 0
     if not heard.any():
         raise ValueError("no training ranges to fit the range model on")
-    dist = np.linalg.norm(positions[:, :, None, :] - anchors[None, None], axis=-1)
-    err = (ranges - (scale * dist + offset))[heard]
+    err = _errors(positions, ranges, anchors, scale, offset)[heard]
     pw = power[heard]
     ok = np.isfinite(err) & np.isfinite(pw).all(axis=-1)
     err, pw = err[ok], pw[ok]
@@ -121,3 +133,59 @@ def fit_range_model(positions: np.ndarray, ranges: np.ndarray, power: np.ndarray
     spread = np.maximum(spread, 1e-3)
     ref = float(spread.flat[int(np.argmax(count))])
     return RangeModel(fps_edges, gap_edges, bias, spread, count, gb, max(gs, 1e-3), ref)
+
+
+@dataclass
+class PlaceModel:
+    """Each anchor's range spread by place: per cell of ``cell`` m (x, y in the anchors' frame)
+    and anchor, the ``quantile`` of the training ranges' |error| heard from that cell (less the
+    power table's bias), where at least ``min_count`` were. Multipath is a property of where the tag is as much as of
+    the signal: on MCD one anchor reads tens of metres long on a road for most of a drive while
+    other anchors heard there with as weak a first path read true. The power table cannot tell
+    the two apart (its weak bins are a mixture of both and get the mixture's spread); a cell's
+    own training ranges can. A table and not a smooth field for the reasons of ``RangeModel``;
+    cells with too few ranges, and every place the training drives did not pass, keep the power
+    table's sigma."""
+
+    cell: float
+    spread: pd.Series  # m, indexed by (ix, iy, anchor); only the cells with >= min_count ranges
+    ref_spread: float  # m, the power model's typical spread: sigmas are relative to it
+
+    def relative_sigma(self, positions: np.ndarray, ranges: np.ndarray) -> np.ndarray:
+        """(T, tags, A): each heard range's spread from where its tag is (positions (T, tags, 3))
+        relative to a typical range's, never below 1; NaN where the cell has no value or the
+        range is not heard."""
+        t, k, a = np.nonzero(ranges > 0)
+        ij = np.floor(positions[t, k, :2] / self.cell)
+        ok = np.isfinite(ij).all(axis=1)  # a NaN position (none solved) finds no cell
+        t, k, a, ij = t[ok], k[ok], a[ok], ij[ok].astype(np.int64)
+        found = self.spread.reindex(pd.MultiIndex.from_arrays([ij[:, 0], ij[:, 1], a])).to_numpy()
+        out = np.full(ranges.shape, np.nan)
+        out[t, k, a] = np.maximum(found / self.ref_spread, 1.0)  # NaN (no value) stays NaN
+        return out
+
+    def cells(self) -> int:
+        """The (cell, anchor) pairs with a value."""
+        return len(self.spread)
+
+
+def fit_place_model(positions: np.ndarray, ranges: np.ndarray, power: np.ndarray, anchors: np.ndarray,
+                    model: RangeModel, scale: np.ndarray | None = None, offset: np.ndarray | None = None,
+                    cell: float = 10.0, min_count: int = 20, quantile: float = 0.95) -> PlaceModel:
+    """positions (R, tags, 3) labelled tag positions in the anchors' frame, ranges (R, tags, A)
+    with 0 = none, power (R, tags, A, 2); ``model``: the power range model, whose bias is taken off
+    each range first (as GO sees it) and whose typical spread the sigmas are relative to. A cell's
+    spread is the quantile of the corrected ranges' |error| there: an anchor that reads long by
+    the same +40 m all over a cell gets a spread of 40 m, not of its scatter around +40."""
+    if not cell > 0:
+        raise ValueError(f"the place cell must be > 0 m, got {cell}")
+    if not 0.0 < quantile < 1.0:
+        raise ValueError(f"quantile must be in (0, 1), got {quantile}")
+    t, k, a = np.nonzero(ranges > 0)
+    err = _errors(positions, ranges, anchors, scale, offset)[t, k, a] - model.bias_of(power[t, k, a])
+    xy = positions[t, k, :2]
+    ok = np.isfinite(err) & np.isfinite(xy).all(axis=1)
+    ij = np.floor(xy[ok] / cell).astype(np.int64)
+    df = pd.DataFrame({"ix": ij[:, 0], "iy": ij[:, 1], "a": a[ok], "dev": np.abs(err[ok])})
+    stats = df.groupby(["ix", "iy", "a"])["dev"].agg(n="size", spread=lambda d: d.quantile(quantile))
+    return PlaceModel(float(cell), stats.loc[stats["n"] >= min_count, "spread"], model.ref_spread)

@@ -11,7 +11,8 @@ estimate for the window ending at that step (its causal output), so that through
 learner supplies what the ranges leave open; where the ranges fix the position GO stays pure
 geometry (``GOConfig``). With ``ranging.model=power`` each range is corrected by, and weighted
 with, a range-error model fitted on the training sequences' power readings
-(``uloc.baselines.ranging``).
+(``uloc.baselines.ranging``); ``ranging.place_cell=<m>`` also weighs each range by its anchor's
+spread where the tag is (solving twice).
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ import numpy as np
 from uloc.baselines.calibration import calibrate_anchors
 from uloc.baselines.estimate import estimate_all
 from uloc.baselines.go import GOConfig, GroundMap, learned_sigma_from_head, path_directions
-from uloc.baselines.ranging import RangeModel, fit_range_model
+from uloc.baselines.ranging import PlaceModel, RangeModel, fit_place_model, fit_range_model
 from uloc.errors import ULocError
 from uloc.tasks import common
 
@@ -62,11 +63,16 @@ def _power(seq, dm, path_hint: str):
     return seq.power[:, list(dm.tag_index)]
 
 
+def _training_ranges(dm, train) -> tuple[np.ndarray, np.ndarray]:
+    """The training sequences' ranges (R, tags, A) and power readings (R, tags, A, 2), stacked."""
+    ranges = np.concatenate([s.ranges[:, list(dm.tag_index)] for s in train])
+    return ranges, np.concatenate([_power(s, dm, "training data") for s in train])
+
+
 def _fit_ranging(cfg, dm, train, positions, anchors, scale, offset) -> RangeModel:
     """The range-error model of ``ranging.model=power`` from the training sequences; positions
     (R, tags, 3) are their labels in the anchors' frame."""
-    ranges = np.concatenate([s.ranges[:, list(dm.tag_index)] for s in train])
-    power = np.concatenate([_power(s, dm, "training data") for s in train])
+    ranges, power = _training_ranges(dm, train)
     r = cfg.ranging
     try:
         model = fit_range_model(positions, ranges, power, anchors, scale, offset, fps_edges=list(r.fps_edges),
@@ -80,6 +86,32 @@ def _fit_ranging(cfg, dm, train, positions, anchors, scale, offset) -> RangeMode
           "bias/spread m (count) per bin:")
     print(model.table(), flush=True)
     return model
+
+
+def _fit_place(cfg, dm, train, positions, anchors, scale, offset, model: RangeModel) -> PlaceModel:
+    """The per-place range spreads of ``ranging.place_cell`` from the training sequences."""
+    r = cfg.ranging
+    ranges, power = _training_ranges(dm, train)
+    place = fit_place_model(positions, ranges, power, anchors, model, scale, offset, cell=float(r.place_cell),
+                            min_count=int(r.place_min_count), quantile=float(r.quantile))
+    print(f"[uloc] place model: {place.cells():,} (cell, anchor) pairs of {float(r.place_cell):g} m with >= "
+          f"{int(r.place_min_count)} training ranges", flush=True)
+    return place
+
+
+def _check_place(cfg, method: str, ranging) -> None:
+    """One-line errors for ``ranging.place_cell`` / ``ranging.place_min_count``."""
+    r = cfg.ranging
+    cell, least = r.get("place_cell"), r.get("place_min_count", 20)
+    if cell is None:
+        return
+    if not _positive(cell):
+        raise ULocError(f"ranging.place_cell={cell}: a cell size in metres > 0, or null")
+    if isinstance(least, bool) or not isinstance(least, int) or least < 1:
+        raise ULocError(f"ranging.place_min_count={least}: a number of training ranges >= 1")
+    if ranging != "power" or method != "go":
+        raise ULocError("ranging.place_cell refines the power range model's sigmas in GO: it needs "
+                        "method=go ranging.model=power")
 
 
 def baseline(cfg):
@@ -103,6 +135,7 @@ def baseline(cfg):
     if method == "go" and go_cfg.map_start is not None and go_cfg.outlier_gate is None:
         raise ULocError("go.map_start needs go.outlier_gate (its gated cost compares the starts): set a gate "
                         "or go.map_start=null")
+    _check_place(cfg, method, ranging)
     n_jobs = _n_jobs(cfg.get("n_jobs"))
     learned_path = cfg.get("learned")
     if learned_path is None:  # go.sigma_learned has a default; the prior acts only with learned=
@@ -187,6 +220,8 @@ def baseline(cfg):
     # the prior map's terrain (and paths)
     ground = GroundMap(train_in_a.reshape(-1, 3), directions=directions) if needs_ground else None
     model = None if ranging is None else _fit_ranging(cfg, dm, train, train_in_a, anchors, scale, offset)
+    place = None if cfg.ranging.get("place_cell") is None else _fit_place(cfg, dm, train, train_in_a, anchors,
+                                                                          scale, offset, model)
     if model is not None:  # the model's sigmas are relative to a typical range's: ranging.sigma_typical
         go_cfg = replace(go_cfg, sigma_range=float(cfg.ranging.sigma_typical))
     split = dm.splits["test"]
@@ -223,6 +258,18 @@ def baseline(cfg):
     procs = min(n_jobs, len(jobs)) if method == "go" else 1  # multilateration: seconds, not worth a process
     t0 = time.perf_counter()
     estimates = estimate_all(jobs, procs)
+    if place is not None:  # the second solve, with each range's place sigma where its cell has one
+        found = total = 0
+        for name, (args, kwargs) in jobs.items():
+            rel = place.relative_sigma(estimates[name], args[2])
+            got = np.isfinite(rel)
+            kwargs["rel_sigma"] = np.where(got, rel, kwargs["rel_sigma"])
+            found, total = found + int(got.sum()), total + int((args[2] > 0).sum())
+        share = found / max(total, 1)
+        print(f"[uloc] place sigmas for {found:,} of {total:,} test ranges ({100 * share:.0f} %); solving again",
+              flush=True)
+        extra["baseline/place_share"] = share
+        estimates = estimate_all(jobs, procs)
     elapsed = time.perf_counter() - t0
     for name in split.names:
         pred[rows[name]] = to_label(estimates[name]).reshape(len(seqs[name]), -1)
@@ -231,11 +278,15 @@ def baseline(cfg):
 
     predictions = {"seq": split.seq_ids, "end": ends, "pred": pred[ends], "target": split.y[ends]}
     name = method if ranging is None else f"{method}_{ranging}"  # e.g. go_power
+    if place is not None:
+        name += "_place"
     if learned_frame is not None:  # a hybrid: tagged apart from plain GO, e.g. go+mamba
         name = f"{name}+{common.run_name(str(learned_path), cfg.get('learned_name'), 'model.name')}"
     tags = common.run_tags(cfg, dm, name)
     tags["anchors"] = which
     tags["ranging"] = str(ranging)
+    if place is not None:
+        tags["place_cell"] = f"{place.cell:g}"
     extra["baseline/seconds"] = elapsed
     metrics = common.finish_estimates(cfg, dm, predictions, name, tags, extra)
     return metrics, {"datamodule": dm, "predictions": predictions}
