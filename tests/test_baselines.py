@@ -500,7 +500,8 @@ def test_place_model_tells_a_multipath_anchor_from_a_true_one_where_the_tag_is()
     assert rel[1, :, :2].max() < 3 and np.isnan(rel[1, :, 2]).all()  # true ranges / unheard
     assert np.isnan(rel[2:]).all()  # off the drive, no position
     assert (rel[np.isfinite(rel)] >= 1).all()  # never tighter than a typical range
-    assert fit_place_model(pos, ranges, power, anchors, model, min_count=10_000).cells() == 0
+    none = fit_place_model(pos, ranges, power, anchors, model, min_count=10_000)
+    assert none.cells() == 0 and np.isnan(none.relative_sigma(at, heard)).all()
     with pytest.raises(ValueError, match="place cell"):
         fit_place_model(pos, ranges, power, anchors, model, cell=0.0)
 

@@ -139,13 +139,13 @@ def fit_range_model(positions: np.ndarray, ranges: np.ndarray, power: np.ndarray
 class PlaceModel:
     """Each anchor's range spread by place: per cell of ``cell`` m (x, y in the anchors' frame)
     and anchor, the ``quantile`` of the training ranges' |error| heard from that cell (less the
-    power table's bias), where at least ``min_count`` were. Multipath is a property of where the tag is as much as of
-    the signal: on MCD one anchor reads tens of metres long on a road for most of a drive while
-    other anchors heard there with as weak a first path read true. The power table cannot tell
-    the two apart (its weak bins are a mixture of both and get the mixture's spread); a cell's
-    own training ranges can. A table and not a smooth field for the reasons of ``RangeModel``;
-    cells with too few ranges, and every place the training drives did not pass, keep the power
-    table's sigma."""
+    power table's bias), where at least ``min_count`` were. Multipath is a property of where the
+    tag is as much as of the signal: on MCD one anchor reads tens of metres long on a road for
+    most of a drive while other anchors heard there with as weak a first path read true. The
+    power table cannot tell the two apart (its weak bins are a mixture of both and get the
+    mixture's spread); a cell's own training ranges can. A table and not a smooth field for the
+    reasons of ``RangeModel``; cells with too few ranges, and every place the training drives
+    did not pass, keep the power table's sigma."""
 
     cell: float
     spread: pd.Series  # m, indexed by (ix, iy, anchor); only the cells with >= min_count ranges
