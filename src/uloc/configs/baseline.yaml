@@ -86,7 +86,7 @@ ranging:
                       # 0.95 and 0.03 chosen on the spatial hold-out of the training data (docs/experiments.md, Idea 5)
   place_cell: null    # m: with model=power, also each anchor's spread by place (cells of this size; ranging.PlaceModel):
                       # GO solves twice, the second time with each range's cell's sigma at the first solution
-                      # (null: off; 10 took the hybrid on the spatial hold-out from 1.093 to 0.852 m, Idea 12);
+                      # (null: off; 10 took the hybrid on the spatial hold-out from 1.093 to 0.839 m, Idea 12);
                       # the run is tagged model=<method>_power_place
   place_min_count: 20 # a (cell, anchor) pair with fewer training ranges keeps the power table's sigma
 # a fit run's predictions.csv on the same data config: GO with a learned prior (a hybrid; null: plain GO).
