@@ -69,10 +69,9 @@ def _training_ranges(dm, train) -> tuple[np.ndarray, np.ndarray]:
     return ranges, np.concatenate([_power(s, dm, "training data") for s in train])
 
 
-def _fit_ranging(cfg, dm, train, positions, anchors, scale, offset) -> RangeModel:
+def _fit_ranging(cfg, positions, ranges, power, anchors, scale, offset) -> RangeModel:
     """The range-error model of ``ranging.model=power`` from the training sequences; positions
-    (R, tags, 3) are their labels in the anchors' frame."""
-    ranges, power = _training_ranges(dm, train)
+    (R, tags, 3) are their labels in the anchors' frame, ranges and power ``_training_ranges``'."""
     r = cfg.ranging
     try:
         model = fit_range_model(positions, ranges, power, anchors, scale, offset, fps_edges=list(r.fps_edges),
@@ -88,10 +87,9 @@ def _fit_ranging(cfg, dm, train, positions, anchors, scale, offset) -> RangeMode
     return model
 
 
-def _fit_place(cfg, dm, train, positions, anchors, scale, offset, model: RangeModel) -> PlaceModel:
+def _fit_place(cfg, positions, ranges, power, anchors, scale, offset, model: RangeModel) -> PlaceModel:
     """The per-place range spreads of ``ranging.place_cell`` from the training sequences."""
     r = cfg.ranging
-    ranges, power = _training_ranges(dm, train)
     place = fit_place_model(positions, ranges, power, anchors, model, scale, offset, cell=float(r.place_cell),
                             min_count=int(r.place_min_count), quantile=float(r.quantile))
     print(f"[uloc] place model: {place.cells():,} (cell, anchor) pairs of {float(r.place_cell):g} m with >= "
@@ -219,9 +217,12 @@ def baseline(cfg):
         directions = np.concatenate([path_directions(p, s.t) for p, s in zip(per_seq, train, strict=True)])
     # the prior map's terrain (and paths)
     ground = GroundMap(train_in_a.reshape(-1, 3), directions=directions) if needs_ground else None
-    model = None if ranging is None else _fit_ranging(cfg, dm, train, train_in_a, anchors, scale, offset)
-    place = None if cfg.ranging.get("place_cell") is None else _fit_place(cfg, dm, train, train_in_a, anchors,
-                                                                          scale, offset, model)
+    model = place = None
+    if ranging is not None:  # the training ranges and power, stacked once for both models
+        train_ranges, train_power = _training_ranges(dm, train)
+        model = _fit_ranging(cfg, train_in_a, train_ranges, train_power, anchors, scale, offset)
+        if cfg.ranging.get("place_cell") is not None:
+            place = _fit_place(cfg, train_in_a, train_ranges, train_power, anchors, scale, offset, model)
     if model is not None:  # the model's sigmas are relative to a typical range's: ranging.sigma_typical
         go_cfg = replace(go_cfg, sigma_range=float(cfg.ranging.sigma_typical))
     split = dm.splits["test"]
