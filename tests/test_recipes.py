@@ -1,5 +1,5 @@
-"""Training recipes: range augmentation (what it changes, what it leaves alone, where it runs)
-and the cosine learning-rate schedule."""
+"""Training recipes: range augmentation (what it changes, what it leaves alone, where it runs),
+the cosine learning-rate schedule and the moving average of the weights."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ from conftest import TINY_SIM, compose_cfg
 from uloc.callbacks import StepLR
 from uloc.models.augment import RangeAugment
 from uloc.tasks import fit
+from uloc.tasks import test as run_test
 from uloc.utils import ULocError
 
 
@@ -116,3 +117,29 @@ def test_lr_schedule_in_fit(tmp_path, schedule):
     _, objects = fit(cfg)
     lr = objects["trainer"].optimizers[0].param_groups[0]["lr"]  # set at the start of the last epoch
     assert lr == pytest.approx(0.002 * 0.5 if schedule == "step" else 0.002 * 0.01)
+
+
+@pytest.mark.parametrize("decay", [0.0, 0.9])
+def test_ema_checkpoints_and_tests_the_averaged_weights(tmp_path, decay):
+    cfg = compose_cfg(tmp_path, ["model=gru", *TINY_SIM, "logger=none", "trainer.max_epochs=2", "callbacks=ema",
+                                 f"callbacks.ema.decay={decay}"])
+    metrics, objects = fit(cfg)
+    ckpt = torch.load(objects["best_checkpoint"], weights_only=True)
+    averaged, raw = ckpt["state_dict"], ckpt["current_model_state"]
+    assert averaged.keys() == raw.keys()
+    same = all(torch.equal(averaged[k], raw[k]) for k in raw)
+    assert same == (decay == 0.0)  # decay 0: the average is the last weights; else it lags them
+    # `test` knows nothing of the average: it reloads the checkpoint's state_dict and gets fit's numbers,
+    # so fit tested (and validation judged) the averaged weights
+    tcfg = compose_cfg(tmp_path / "t", [f"ckpt_path={objects['best_checkpoint']}", "logger=none",
+                                        "trainer.enable_progress_bar=false", "trainer.accelerator=cpu"],
+                       config_name="test")
+    tmetrics, _ = run_test(tcfg)
+    assert tmetrics["test/rmse"] == pytest.approx(metrics["test/rmse"], rel=1e-5)
+
+
+@pytest.mark.parametrize("bad", ["callbacks.ema.decay=1.0", "callbacks.ema.decay=-0.1", "callbacks.ema.every_n_steps=0"])
+def test_bad_ema_option_is_one_clear_error(tmp_path, bad):
+    cfg = compose_cfg(tmp_path, ["model=gru", *TINY_SIM, "logger=none", "callbacks=ema", bad])
+    with pytest.raises(ULocError, match=r"callbacks\.ema: (decay|every_n_steps) must be"):
+        fit(cfg)

@@ -1,7 +1,8 @@
 """Lightning callbacks of the project."""
 
+from uloc.callbacks.ema import EMA
 from uloc.callbacks.fault import FaultInjection
 from uloc.callbacks.lr import StepLR
 from uloc.callbacks.timing import EpochTimer
 
-__all__ = ["EpochTimer", "FaultInjection", "StepLR"]
+__all__ = ["EMA", "EpochTimer", "FaultInjection", "StepLR"]
