@@ -143,3 +143,13 @@ def test_ctrl_c_marks_run_killed(tmp_path):
     run = mlflow.search_runs(experiment_names=["uloc"], output_format="list")[0]
     assert run.info.status == "KILLED"
     assert run.data.params["model/name"] == "gru"  # what was logged before the interrupt is kept
+
+
+def test_last_checkpoint_is_the_last_epoch_even_when_it_is_not_the_best(tmp_path):
+    # lr 0: every epoch validates the same, so only epoch 0 is ever the best; last.ckpt must still
+    # be the last epoch (a resume from it would otherwise redo every epoch since the best)
+    cfg = compose_cfg(tmp_path, ["model=mamba", *TINY_SIM, "logger=none", "trainer.max_epochs=2", "model.lr=0.0"])
+    _, objects = fit(cfg)
+    checkpoints = tmp_path / "out" / "checkpoints"
+    assert torch.load(checkpoints / "last.ckpt", weights_only=True)["epoch"] == 1
+    assert objects["best_checkpoint"] == str(checkpoints / "best-000.ckpt")

@@ -55,7 +55,7 @@ def _test_best(cfg, model, dm, trainer, callbacks, loggers):
     objects = {"datamodule": dm, "model": model, "trainer": trainer, "loggers": loggers}
     if not cfg.get("test_after_fit", True):
         return metrics, objects
-    best = next((cb.best_model_path for cb in callbacks if isinstance(cb, ModelCheckpoint)), "")
+    best = next((cb.best_model_path for cb in callbacks if isinstance(cb, ModelCheckpoint) and cb.monitor), "")
     if best:
         ckpt = load_checkpoint(best)
         model.load_state_dict(ckpt["state_dict"])

@@ -1,4 +1,4 @@
-# best checkpoint by validation RMSE (monitor: auto = the data's val RMSE key) and `last`
+# best checkpoint by validation RMSE (monitor: auto = the data's val RMSE key)
 model_checkpoint:
   _target_: lightning.pytorch.callbacks.ModelCheckpoint
   dirpath: ${paths.output_dir}/checkpoints
@@ -6,8 +6,16 @@ model_checkpoint:
   monitor: auto
   mode: min
   save_top_k: 1
-  save_last: true
   auto_insert_metric_name: false
+# last.ckpt at the end of every epoch, to resume from (ModelCheckpoint's own save_last writes it
+# only in the epochs that improve the best, since Lightning 2.6)
+last_checkpoint:
+  _target_: lightning.pytorch.callbacks.ModelCheckpoint
+  dirpath: ${paths.output_dir}/checkpoints
+  filename: last
+  monitor: null
+  save_top_k: 1
+  enable_version_counter: false
 progress_bar:
   _target_: lightning.pytorch.callbacks.TQDMProgressBar
   refresh_rate: 20
