@@ -100,9 +100,10 @@ def _fit_place(cfg, positions, ranges, power, anchors, scale, offset, model: Ran
 def _check_place(cfg, method: str, ranging) -> None:
     """One-line errors for ``ranging.place_cell`` / ``ranging.place_min_count``."""
     r = cfg.ranging
-    cell, least = r.get("place_cell"), r.get("place_min_count", 20)
+    cell = r.get("place_cell")
     if cell is None:
         return
+    least = r.place_min_count  # baseline.yaml's default, read as _fit_place reads it
     if not _positive(cell):
         raise ULocError(f"ranging.place_cell={cell}: a cell size in metres > 0, or null")
     if isinstance(least, bool) or not isinstance(least, int) or least < 1:
