@@ -734,6 +734,45 @@ def test_fuse_takes_geometry_off_the_training_map(tmp_path, gru_fit):
 
 
 @pytest.mark.slow
+def test_smooth_chooses_its_ratio_on_validation_and_is_scored_like_fit(tmp_path, gru_fit):
+    """smooth: the checkpoint's test estimates unfiltered are fit's; the ratio is the grid's best
+    on validation (or the one given); the run is tagged <model>+cv with the checkpoint's seed;
+    bad ratio or gap: one-line errors."""
+    from conftest import TINY_SIM
+
+    from uloc.errors import ULocError
+    from uloc.evaluation.smoothing import RATIO_GRID, filter_windows
+    from uloc.tasks.smooth import smooth
+
+    data = [a for a in TINY_SIM if a.startswith("data")] + [f"data.root={gru_fit / 'sim_data'}"]
+    ckpt = next((gru_fit / "checkpoints").glob("best-*.ckpt"))
+    learned = json.loads((gru_fit / "metrics.json").read_text())
+    out, state = smooth(compose_cfg(tmp_path / "chosen", [f"ckpt_path={ckpt}", *data], "smooth"))
+    assert out["smooth/test_unfiltered"] == pytest.approx(learned["test/rmse"], rel=1e-5)
+    scores = state["scores"]
+    best = min(scores, key=lambda r: scores[r])
+    assert set(scores) == {None, *RATIO_GRID} and out["smooth/val"] == scores[best]
+    assert out["smooth/applied"] == float(best is not None)
+    if best is None:  # validation prefers the raw estimates: the test is left as it is
+        assert out["test/rmse"] == pytest.approx(learned["test/rmse"], rel=1e-5)
+    fixed, _ = smooth(compose_cfg(tmp_path / "fixed", [f"ckpt_path={ckpt}", *data, "ratio=0.01"], "smooth"))
+    assert fixed["smooth/ratio"] == 0.01 and fixed["smooth/applied"] == 1.0
+    # its test estimates are the filter over fit's own, sequence by sequence
+    raw, smoothed = (pd.read_csv(p / "predictions.csv") for p in (gru_fit, tmp_path / "fixed" / "out"))
+    cols = [c for c in raw.columns if c.startswith("pred_")]
+    expected = filter_windows(raw.t.values, raw.sequence.values, raw[cols].values, 0.01)
+    np.testing.assert_allclose(smoothed[cols].values, expected, atol=2e-6)
+    assert np.abs(expected - raw[cols].values).max() > 1e-3  # and it did move them
+    client = mlflow.MlflowClient(os.environ["MLFLOW_TRACKING_URI"])
+    runs = client.search_runs([e.experiment_id for e in client.search_experiments()], "tags.task = 'smooth'")
+    assert len(runs) == 2 and {(r.data.tags["model"], r.data.tags["seed"]) for r in runs} == {("gru+cv", "0")}
+    assert (tmp_path / "fixed" / "out" / "predictions.csv").is_file()
+    for bad, message in (("ratio=0", "ratio=0: must be a positive number"), ("gap=-1", "gap=-1: must be")):
+        with pytest.raises(ULocError, match=message):
+            smooth(compose_cfg(tmp_path / "bad", [f"ckpt_path={ckpt}", *data, bad], "smooth"))
+
+
+@pytest.mark.slow
 def test_baseline_go_with_a_learned_prior_is_tagged_and_checked(tmp_path, gru_fit):
     """baseline method=go learned=<fit run>/predictions.csv: a GO run tagged go+<model> with the
     seed given; a file of other windows, a missing sigma or another method: one-line errors."""

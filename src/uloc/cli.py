@@ -29,6 +29,8 @@ VERBS = {
                "a deployable model file: export ckpt_path=<file.ckpt> [format=export|torchscript]"),
     "fuse": ("uloc.tasks.fuse", "fuse",
              "learned + geometry per window: fuse learned=<predictions.csv> geometry=<predictions.csv>"),
+    "smooth": ("uloc.tasks.smooth", "smooth",
+               "a checkpoint's estimates through a causal filter tuned on validation: smooth ckpt_path=<file.ckpt>"),
     "check-data": ("uloc.tasks.check_data", "check_data",
                    "data quality report: range consistency, anchor ID swaps, coverage, visibility"),
     "ingest": ("uloc.tasks.ingest", "ingest_task",
