@@ -767,7 +767,8 @@ def test_smooth_chooses_its_ratio_on_validation_and_is_scored_like_fit(tmp_path,
     runs = client.search_runs([e.experiment_id for e in client.search_experiments()], "tags.task = 'smooth'")
     assert len(runs) == 2 and {(r.data.tags["model"], r.data.tags["seed"]) for r in runs} == {("gru+cv", "0")}
     assert (tmp_path / "fixed" / "out" / "predictions.csv").is_file()
-    for bad, message in (("ratio=0", "ratio=0: must be a positive number"), ("gap=-1", "gap=-1: must be")):
+    for bad, message in (("ratio=0", "ratio=0: must be a positive number"), ("gap=-1", "gap=-1: must be"),
+                         ("ratio=fast", "ratio=fast: must be a positive number")):
         with pytest.raises(ULocError, match=message):
             smooth(compose_cfg(tmp_path / "bad", [f"ckpt_path={ckpt}", *data, bad], "smooth"))
 

@@ -11,7 +11,7 @@ coordinates (it does not depend on the measurements). The model has one free par
 ratio ``q / r`` of the acceleration noise density (m²/s³) to the estimates' noise variance
 (m²), in 1/s³: large follows the estimates closely, small smooths more. scipy and
 filterpy-like libraries would need a loop over coordinates and restarts around gaps; the
-twenty lines below are the whole filter.
+class below is the whole filter.
 """
 
 from __future__ import annotations

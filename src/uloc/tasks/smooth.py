@@ -7,7 +7,8 @@ the filter's one parameter (:mod:`uloc.evaluation.smoothing`) is the ratio of th
 lowest validation RMSE (or ``ratio=`` as given), never chosen on the test sequences. Where no
 ratio beats the unfiltered estimates on validation, the estimates are left as they are. The
 test is scored and logged as ``fit`` scores it, as a run tagged ``model=<model>+cv``, so
-``report`` and ``aggregate`` put it beside the model's own runs.
+``report`` and ``aggregate`` put it beside the model's own runs. A Gaussian head's σ is not
+carried through the filter: the run's ``predictions.csv`` holds positions only.
 """
 
 from __future__ import annotations
@@ -33,6 +34,16 @@ def _estimates(model, dm, role: str, batch_size: int):
     return split.t[ends], split.seq_ids, pred.astype(np.float64), split.y[ends], ends
 
 
+def _positive(value, key: str, what: str) -> float:
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        number = float("nan")
+    if not (np.isfinite(number) and number > 0):
+        raise ULocError(f"{key}={value}: must be {what}")
+    return number
+
+
 def _from_checkpoint(cfg: DictConfig, ckpt: dict) -> None:
     """``seed`` and ``experiment_name`` left null: the checkpoint's run's (so that the smoothed
     run is averaged over seeds and sits in the same MLflow experiment)."""
@@ -50,11 +61,9 @@ def smooth(cfg: DictConfig) -> tuple[dict[str, float], dict]:
     ckpt, model = load_module(cfg.ckpt_path)
     model.eval()
     _from_checkpoint(cfg, ckpt)
-    gap = float(cfg.gap)
-    if not gap > 0:
-        raise ULocError(f"gap={cfg.gap}: must be a positive number of seconds")
-    if cfg.ratio is not None and not float(cfg.ratio) > 0:
-        raise ULocError(f"ratio={cfg.ratio}: must be a positive number (1/s³), or null to choose it on validation")
+    gap, ratio = _positive(cfg.gap, "gap", "a positive number of seconds"), None
+    if cfg.ratio is not None:
+        ratio = _positive(cfg.ratio, "ratio", "a positive number (1/s³), or null to choose it on validation")
     dm = common.build_datamodule(data_config(cfg, ckpt))
     dm.set_scaler(model.scaler_state())
     dm.setup("fit")
@@ -69,10 +78,9 @@ def smooth(cfg: DictConfig) -> tuple[dict[str, float], dict]:
         return float(np.sqrt(((dm.midpoints(pred) - dm.midpoints(target)) ** 2).sum(axis=1).mean())) * scale
 
     t, seq, pred, target, _ = _estimates(model, dm, "val", int(cfg.batch_size))
-    grid = RATIO_GRID if cfg.ratio is None else (float(cfg.ratio),)
-    best, scores = choose_ratio(t, seq, pred, target, score, grid, gap)
-    if cfg.ratio is not None:
-        best = float(cfg.ratio)  # as given, even where validation prefers the raw estimates
+    best, scores = choose_ratio(t, seq, pred, target, score, RATIO_GRID if ratio is None else (ratio,), gap)
+    if ratio is not None:
+        best = ratio  # as given, even where validation prefers the raw estimates
     unit = dm.unit
     print(f"[uloc] validation RMSE ({len(t):,} windows): unfiltered {scores[None]:.3f} {unit}, "
           + (f"filtered with ratio {best:.4g}/s³ {scores[best]:.3f} {unit}" if best is not None
