@@ -22,7 +22,7 @@ from uloc.evaluation.smoothing import RATIO_GRID, choose_ratio, filter_windows
 from uloc.models.module import UNIT_SCALE
 from uloc.tasks import common
 from uloc.tasks.predict import _batch
-from uloc.tasks.test import data_config, load_module
+from uloc.tasks.test import check_dims, data_config, load_module
 
 
 def _estimates(model, dm, role: str, batch_size: int):
@@ -67,9 +67,7 @@ def smooth(cfg: DictConfig) -> tuple[dict[str, float], dict]:
     dm = common.build_datamodule(data_config(cfg, ckpt))
     dm.set_scaler(model.scaler_state())
     dm.setup("fit")
-    if dm.input_dim != model.hparams.input_dim or dm.output_dim != model.hparams.output_dim:
-        raise ULocError(f"ckpt_path {cfg.ckpt_path}: model expects {model.hparams.input_dim} inputs/"
-                        f"{model.hparams.output_dim} outputs, data {dm.name} gives {dm.input_dim}/{dm.output_dim}")
+    check_dims(cfg.ckpt_path, model, dm)
     if len(dm.splits["val"].starts) == 0:
         raise ULocError(f"data {dm.name}: the validation split has no windows, and smooth chooses its ratio there")
     scale = UNIT_SCALE[dm.unit]

@@ -34,6 +34,15 @@ def load_module(path) -> tuple[dict, UWBLocalizer]:
     return ckpt, model
 
 
+def check_dims(path, model: UWBLocalizer, dm) -> None:
+    """The checkpoint's model and the set-up data module agree on inputs and outputs."""
+    if dm.input_dim != model.hparams.input_dim or dm.output_dim != model.hparams.output_dim:
+        raise ULocError(
+            f"ckpt_path {path}: model expects {model.hparams.input_dim} inputs/{model.hparams.output_dim} "
+            f"outputs, data {dm.name} gives {dm.input_dim}/{dm.output_dim} (check data.tags / data.features)"
+        )
+
+
 def test(cfg: DictConfig) -> tuple[dict[str, float], dict]:
     common.quiet_known_warnings()
     common.set_threads()
@@ -42,11 +51,7 @@ def test(cfg: DictConfig) -> tuple[dict[str, float], dict]:
     dm = common.build_datamodule(data_config(cfg, ckpt))
     dm.set_scaler(model.scaler_state())
     dm.setup("test")
-    if dm.input_dim != model.hparams.input_dim or dm.output_dim != model.hparams.output_dim:
-        raise ULocError(
-            f"ckpt_path {cfg.ckpt_path}: model expects {model.hparams.input_dim} inputs/{model.hparams.output_dim} "
-            f"outputs, data {dm.name} gives {dm.input_dim}/{dm.output_dim} (check data.tags / data.features)"
-        )
+    check_dims(cfg.ckpt_path, model, dm)
     name = str(model.hparams.get("name") or type(model.net).__name__)
     common.describe_model(model, name)
     loggers = common.build_loggers(cfg, common.run_tags(cfg, dm, name))
