@@ -19,6 +19,7 @@ import numpy as np
 import pandas as pd
 
 from uloc.evaluation.uncertainty import gaussian_scores, reliability_curve
+from uloc.metrics import rmse_of
 
 log = logging.getLogger("uloc")
 
@@ -51,10 +52,10 @@ def seed_ensemble(frames: list[pd.DataFrame], scale: float = 1.0):
     label = _mid(frames[0], "label", tags, axes)
     mean = mids.mean(axis=0)
     err = mean - label
-    metrics = {"ensemble/rmse": float(np.sqrt((err**2).sum(1).mean())) * scale}
+    metrics = {"ensemble/rmse": rmse_of(err) * scale}
     for name in base.sequence.unique():
         sel = (base.sequence == name).values
-        metrics[f"ensemble/rmse/{name}"] = float(np.sqrt((err[sel] ** 2).sum(1).mean())) * scale
+        metrics[f"ensemble/rmse/{name}"] = rmse_of(err[sel]) * scale
     spread = mids.var(axis=0, ddof=1)
     # windows where every seed gives the same estimate (deterministic parts, e.g. a fused run's
     # geometric windows) have no spread: it is no uncertainty estimate there, so it is not scored
