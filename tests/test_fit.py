@@ -147,16 +147,17 @@ def test_rmse_results_with_one_test_sequence():
     assert results == {"test/rmse": 5.0, "test/rmse/only": 5.0} and counts == {"only": 1}
 
 
-def test_rmse_of_matches_grouped_rmse():
+def test_scoring_rmse_matches_grouped_rmse():
     """The numpy RMSE that predict, smooth and the seed ensemble score with equals GroupedRMSE's."""
     import numpy as np
     import torch
 
-    from uloc.metrics import GroupedRMSE, rmse_of
+    from uloc.evaluation.scoring import rmse
+    from uloc.metrics import GroupedRMSE
 
     rng = np.random.default_rng(0)
     pred, target = rng.normal(size=(50, 2)), rng.normal(size=(50, 2))
     metric = GroupedRMSE(1)
     metric.update(torch.from_numpy(pred), torch.from_numpy(target))
-    assert rmse_of(pred - target) == pytest.approx(float(metric.compute()["overall"]))
-    assert rmse_of(np.array([[3.0, 4.0], [0.0, 0.0]])) == pytest.approx(np.sqrt(12.5))
+    assert rmse(pred - target) == pytest.approx(float(metric.compute()["overall"]))
+    assert rmse(np.array([[3.0, 4.0], [0.0, 0.0]])) == pytest.approx(np.sqrt(12.5))

@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from uloc.evaluation import scoring
 from uloc.evaluation.uncertainty import gaussian_scores, reliability_curve
-from uloc.metrics import rmse_of
 
 log = logging.getLogger("uloc")
 
@@ -52,10 +52,10 @@ def seed_ensemble(frames: list[pd.DataFrame], scale: float = 1.0):
     label = _mid(frames[0], "label", tags, axes)
     mean = mids.mean(axis=0)
     err = mean - label
-    metrics = {"ensemble/rmse": rmse_of(err) * scale}
+    metrics = {"ensemble/rmse": scoring.rmse(err) * scale}
     for name in base.sequence.unique():
         sel = (base.sequence == name).values
-        metrics[f"ensemble/rmse/{name}"] = rmse_of(err[sel]) * scale
+        metrics[f"ensemble/rmse/{name}"] = scoring.rmse(err[sel]) * scale
     spread = mids.var(axis=0, ddof=1)
     # windows where every seed gives the same estimate (deterministic parts, e.g. a fused run's
     # geometric windows) have no spread: it is no uncertainty estimate there, so it is not scored

@@ -1,15 +1,7 @@
 from __future__ import annotations
 
-import numpy as np
 import torch
 from torchmetrics import Metric
-
-
-def rmse_of(err: np.ndarray) -> float:
-    """sqrt(mean |e|^2) of position errors (N, d): the RMSE of the Euclidean error, as GroupedRMSE
-    computes it, for the verbs that score numpy arrays (predict, smooth, the seed ensemble)."""
-    err = np.asarray(err, dtype=np.float64)
-    return float(np.sqrt((err**2).sum(axis=-1).mean()))
 
 
 def position_of_interest(pos: torch.Tensor, num_tags: int, pos_dim: int) -> torch.Tensor:

@@ -19,7 +19,7 @@ import torch
 from omegaconf import DictConfig
 
 from uloc.errors import ULocError
-from uloc.metrics import rmse_of
+from uloc.evaluation import scoring
 from uloc.models.module import UNIT_SCALE
 from uloc.models.streaming import make_stream
 from uloc.tasks import common
@@ -114,7 +114,7 @@ def predict(cfg: DictConfig) -> tuple[dict[str, float], dict]:
     if scored.any():  # the file's own labels: the paper's metric on the windows both modes share
         label = split.y[rows[scored]]
         err = dm.midpoints(pos[scored]) - dm.midpoints(label)
-        rmse = rmse_of(err) * UNIT_SCALE[dm.unit]
+        rmse = scoring.rmse(err) * UNIT_SCALE[dm.unit]
         metrics[f"predict/rmse{'' if dm.unit == 'm' else '_' + dm.unit}"] = rmse
     mode = "stream" if cfg.stream else "batch"
     print(f"[uloc] {mode}: {len(rows):,} predictions for {path.name} in {elapsed:.2f} s -> {out}", flush=True)

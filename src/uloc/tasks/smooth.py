@@ -18,8 +18,8 @@ import torch
 from omegaconf import DictConfig, open_dict
 
 from uloc.errors import ULocError
+from uloc.evaluation import scoring
 from uloc.evaluation.smoothing import RATIO_GRID, choose_ratio, filter_windows
-from uloc.metrics import rmse_of
 from uloc.models.module import UNIT_SCALE
 from uloc.tasks import common
 from uloc.tasks.predict import _batch
@@ -74,7 +74,7 @@ def smooth(cfg: DictConfig) -> tuple[dict[str, float], dict]:
     scale = UNIT_SCALE[dm.unit]
 
     def score(pred, target):
-        return rmse_of(dm.midpoints(pred) - dm.midpoints(target)) * scale
+        return scoring.rmse(dm.midpoints(pred) - dm.midpoints(target)) * scale
 
     t, seq, pred, target, _ = _estimates(model, dm, "val", int(cfg.batch_size))
     best, scores = choose_ratio(t, seq, pred, target, score, RATIO_GRID if ratio is None else (ratio,), gap)
