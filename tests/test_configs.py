@@ -56,3 +56,17 @@ class _FakeDims:
 def test_test_config_composes(tmp_path):
     cfg = compose_cfg(tmp_path, ["ckpt_path=x.ckpt"], config_name="test")
     assert cfg.get("data") is None and cfg.ckpt_path == "x.ckpt"
+
+
+def test_positive_takes_finite_numbers_above_zero_only():
+    """common.positive, the check behind baseline's and smooth's positive options: ints and
+    floats > 0 pass as floats; zero, negatives, inf, NaN, bools and strings get the one-line
+    ``<key>=<value>: <what>`` error; null passes only where the option may be null."""
+    from uloc.errors import ULocError
+
+    assert common.positive(2, "gap", "seconds > 0") == 2.0
+    assert common.positive(0.5, "gap", "seconds > 0") == 0.5
+    assert common.positive(None, "go.sigma_road", "metres > 0, or null", optional=True) is None
+    for bad in (0, -1.0, float("inf"), float("nan"), True, "1.0", None):
+        with pytest.raises(ULocError, match=rf"^go\.sigma_road={bad}: metres > 0$"):
+            common.positive(bad, "go.sigma_road", "metres > 0")

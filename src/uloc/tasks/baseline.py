@@ -50,11 +50,6 @@ def _n_jobs(value) -> int:
     return value
 
 
-def _positive(value) -> bool:
-    """A number > 0: an int or a float, not a bool (nor NaN)."""
-    return not isinstance(value, bool) and isinstance(value, int | float) and value > 0
-
-
 def _power(seq, dm, path_hint: str):
     """The sequence's (T, tags, A, 2) power readings, or a one-line error naming it."""
     if seq.power is None:
@@ -104,8 +99,7 @@ def _check_place(cfg, method: str, ranging) -> None:
     if cell is None:
         return
     least = r.place_min_count  # baseline.yaml's default, read as _fit_place reads it
-    if not _positive(cell):
-        raise ULocError(f"ranging.place_cell={cell}: a cell size in metres > 0, or null")
+    common.positive(cell, "ranging.place_cell", "a cell size in metres > 0, or null")
     if isinstance(least, bool) or not isinstance(least, int) or least < 1:
         raise ULocError(f"ranging.place_min_count={least}: a number of training ranges >= 1")
     if ranging != "power" or method != "go":
@@ -144,26 +138,17 @@ def baseline(cfg):
     if method != "go" and learned_path is not None:
         raise ULocError(f"learned= is a prior of method=go, not of method={method}")
     ref = go_cfg.learned_sigma_ref
-    if ref is not None and not _positive(ref):
-        raise ULocError(f"go.learned_sigma_ref={ref}: a head sigma in metres > 0, or null")
-    if not _positive(go_cfg.learned_sigma_power):
-        raise ULocError(f"go.learned_sigma_power={go_cfg.learned_sigma_power}: a number > 0")
+    common.positive(ref, "go.learned_sigma_ref", "a head sigma in metres > 0, or null", optional=True)
+    common.positive(go_cfg.learned_sigma_power, "go.learned_sigma_power", "a number > 0")
     if ref is not None and learned_path is None:
         raise ULocError("go.learned_sigma_ref weighs the learned prior: it needs learned=<predictions.csv>")
-    jump = go_cfg.learned_jump
-    if jump is not None and not _positive(jump):
-        raise ULocError(f"go.learned_jump={jump}: a distance in metres > 0, or null")
+    common.positive(go_cfg.learned_jump, "go.learned_jump", "a distance in metres > 0, or null", optional=True)
     window = go_cfg.learned_jump_window
     if isinstance(window, bool) or not isinstance(window, int) or window < 1:
         raise ULocError(f"go.learned_jump_window={window}: a number of steps >= 1")
-    road = go_cfg.sigma_road
-    if road is not None and not _positive(road):
-        raise ULocError(f"go.sigma_road={road}: a distance in metres > 0, or null")
-    if not _positive(go_cfg.road_near):
-        raise ULocError(f"go.road_near={go_cfg.road_near}: a distance in metres > 0")
-    stitch = go_cfg.sigma_stitch
-    if stitch is not None and not _positive(stitch):
-        raise ULocError(f"go.sigma_stitch={stitch}: a distance in metres > 0, or null")
+    road = common.positive(go_cfg.sigma_road, "go.sigma_road", "a distance in metres > 0, or null", optional=True)
+    common.positive(go_cfg.road_near, "go.road_near", "a distance in metres > 0")
+    common.positive(go_cfg.sigma_stitch, "go.sigma_stitch", "a distance in metres > 0, or null", optional=True)
     for name in ("learned_max_anchors", "road_max_anchors"):
         most = getattr(go_cfg, name)
         if most is not None and (isinstance(most, bool) or not isinstance(most, int) or most < 0):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import math
 import os
 import warnings
 from pathlib import Path
@@ -54,6 +55,16 @@ class _DropTips(logging.Filter):
 
     def filter(self, record: logging.LogRecord) -> bool:
         return "Tip:" not in str(record.msg)
+
+
+def positive(value, key: str, what: str, optional: bool = False) -> float | None:
+    """``value`` as a finite number > 0 (an int or a float, not a bool), or a one-line
+    ``<key>=<value>: <what>`` error; None passes through when ``optional``."""
+    if value is None and optional:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int | float) or not (math.isfinite(value) and value > 0):
+        raise ULocError(f"{key}={value}: {what}")
+    return float(value)
 
 
 def read_predictions(path: str, what: str) -> pd.DataFrame:

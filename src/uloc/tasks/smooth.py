@@ -35,16 +35,6 @@ def _estimates(model, dm, role: str, batch_size: int):
     return split.t[ends], split.seq_ids, pred.astype(np.float64), split.y[ends], ends
 
 
-def _positive(value, key: str, what: str) -> float:
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        number = float("nan")
-    if not (np.isfinite(number) and number > 0):
-        raise ULocError(f"{key}={value}: must be {what}")
-    return number
-
-
 def _from_checkpoint(cfg: DictConfig, ckpt: dict) -> None:
     """``seed`` and ``experiment_name`` left null: the checkpoint's run's (so that the smoothed
     run is averaged over seeds and sits in the same MLflow experiment)."""
@@ -62,9 +52,9 @@ def smooth(cfg: DictConfig) -> tuple[dict[str, float], dict]:
     ckpt, model = load_module(cfg.ckpt_path)
     model.eval()
     _from_checkpoint(cfg, ckpt)
-    gap, ratio = _positive(cfg.gap, "gap", "a positive number of seconds"), None
-    if cfg.ratio is not None:
-        ratio = _positive(cfg.ratio, "ratio", "a positive number (1/s³), or null to choose it on validation")
+    gap = common.positive(cfg.gap, "gap", "must be a positive number of seconds")
+    ratio = common.positive(cfg.ratio, "ratio", "must be a positive number (1/s³), or null to choose it on validation",
+                            optional=True)
     dm = common.build_datamodule(data_config(cfg, ckpt))
     dm.set_scaler(model.scaler_state())
     dm.setup("fit")
