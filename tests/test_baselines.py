@@ -844,8 +844,8 @@ def test_interpolate_gaps_moves_through_unsolved_steps():
 
 def test_breakdown_traces_the_error_to_its_segment(tmp_path):
     """breakdown: per-segment RMSE of the tags' midpoint; the segment that holds the error has
-    all of the sequence's squared error, 'all' is the sequence's RMSE; bad files and unknown
-    sequences fail in one line naming them."""
+    all of the sequence's squared error, 'all' is the sequence's RMSE; bad files, unknown sequences and
+    segment lengths that are not finite numbers > 0 fail in one line naming them."""
     from uloc.errors import ULocError
     from uloc.tasks.breakdown import breakdown
 
@@ -874,6 +874,12 @@ def test_breakdown_traces_the_error_to_its_segment(tmp_path):
 
     with pytest.raises(ULocError, match="sequence=nope: not in"):
         breakdown(compose_cfg(tmp_path, [f"predictions={path}", "sequence=nope"], "breakdown"))
+    for seconds in ("0", "-5", "inf", "abc"):
+        with pytest.raises(ULocError, match=rf"^seconds={seconds}: must be a finite number > 0$"):
+            breakdown(compose_cfg(tmp_path, [f"predictions={path}", f"seconds={seconds}"], "breakdown"))
+    from uloc.tasks.breakdown import segment_table
+
+    assert segment_table(pd.DataFrame(frame), np.int64(30))["segment"].tolist() == [0, 1, "all"]
     bad = tmp_path / "bad.csv"
     pd.DataFrame(frame).drop(columns=["label_pt1y"]).to_csv(bad, index=False)
     with pytest.raises(ULocError, match=r"bad.csv: lacks label_pt1y"):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hydra
 import lightning as L
+import numpy as np
 import pytest
 import torch
 from conftest import compose_cfg
@@ -59,14 +60,15 @@ def test_test_config_composes(tmp_path):
 
 
 def test_positive_takes_finite_numbers_above_zero_only():
-    """common.positive, the check behind baseline's and smooth's positive options: ints and
-    floats > 0 pass as floats; zero, negatives, inf, NaN, bools and strings get the one-line
+    """common.positive, the check behind baseline's, smooth's and breakdown's positive options:
+    ints and floats > 0 (numpy's too) pass as floats; zero, negatives, inf, NaN, bools and strings get the one-line
     ``<key>=<value>: <what>`` error; null passes only where the option may be null."""
     from uloc.errors import ULocError
 
     assert common.positive(2, "gap", "seconds > 0") == 2.0
     assert common.positive(0.5, "gap", "seconds > 0") == 0.5
+    assert common.positive(np.int64(3), "seconds", "seconds > 0") == 3.0  # breakdown.segment_table's numpy input
     assert common.positive(None, "go.sigma_road", "metres > 0, or null", optional=True) is None
-    for bad in (0, -1.0, float("inf"), float("nan"), True, "1.0", None):
+    for bad in (0, -1.0, float("inf"), float("nan"), True, np.bool_(True), np.float64(0.0), "1.0", None):
         with pytest.raises(ULocError, match=rf"^go\.sigma_road={bad}: metres > 0$"):
             common.positive(bad, "go.sigma_road", "metres > 0")

@@ -40,8 +40,7 @@ def midpoint_errors(frame: pd.DataFrame, path: str = "predictions") -> np.ndarra
 def segment_table(frame: pd.DataFrame, seconds: float, path: str = "predictions") -> pd.DataFrame:
     """One row per (sequence, segment): start_s, end_s (from the sequence's first row), rows,
     rmse, max, share (of the sequence's squared error); then one row per sequence (segment 'all')."""
-    if not seconds > 0:
-        raise ULocError(f"seconds={seconds}: must be > 0")
+    seconds = common.positive(seconds, "seconds", "must be a finite number > 0")
     err = midpoint_errors(frame, path)
     if not np.isfinite(err).all():
         raise ULocError(f"{path}: {int((~np.isfinite(err)).sum())} rows with non-finite positions")
@@ -71,7 +70,7 @@ def breakdown(cfg):
         if name not in set(frame["sequence"]):
             raise ULocError(f"sequence={name}: not in {path} (has: {', '.join(frame['sequence'].unique())})")
         frame = frame[frame["sequence"] == name]
-    table = segment_table(frame, float(cfg.seconds), path)
+    table = segment_table(frame, cfg.seconds, path)
     out = Path(str(cfg.paths.output_dir))
     out.mkdir(parents=True, exist_ok=True)
     table.to_csv(out / "breakdown.csv", index=False)

@@ -6,6 +6,7 @@ import contextlib
 import json
 import logging
 import math
+import numbers
 import os
 import warnings
 from pathlib import Path
@@ -58,11 +59,12 @@ class _DropTips(logging.Filter):
 
 
 def positive(value, key: str, what: str, optional: bool = False) -> float | None:
-    """``value`` as a finite number > 0 (an int or a float, not a bool), or a one-line
-    ``<key>=<value>: <what>`` error; None passes through when ``optional``."""
+    """``value`` as a finite real number > 0 (Python's or numpy's ints and floats, not a bool),
+    or a one-line ``<key>=<value>: <what>`` error; None passes through when ``optional``."""
     if value is None and optional:
         return None
-    if isinstance(value, bool) or not isinstance(value, int | float) or not (math.isfinite(value) and value > 0):
+    real = isinstance(value, numbers.Real) and not isinstance(value, bool | np.bool_)
+    if not (real and math.isfinite(value) and value > 0):
         raise ULocError(f"{key}={value}: {what}")
     return float(value)
 
