@@ -126,6 +126,49 @@ def test_bad_baseline_option(tmp_path, args, fragment):
     assert fragment in line, line
 
 
+def _bad_result_files(tmp_path: Path, case: str) -> tuple[list[str], str]:
+    """aggregate's arguments for a bad ``files=`` case and a fragment the error must contain."""
+    import json
+
+    good = tmp_path / "r_seed0.json"
+    good.write_text(json.dumps({"command": "fit seed=0", "metrics": {"test/rmse": 1.0}}))
+    bad = tmp_path / "r_seed1.json"
+    if case == "missing":
+        return [f"files={tmp_path / 'nosuch.json'}"], f"{tmp_path / 'nosuch.json'}: no such result file"
+    if case == "no_match":
+        return [f"files={tmp_path}/zz*.json"], "no file matches"
+    if case == "malformed":
+        bad.write_text('{"metrics": {"test/rmse": 1.0')
+        return [f"files={tmp_path}/r_seed*.json"], f"{bad}: not a result file (JSONDecodeError"
+    if case == "no_metrics":
+        bad.write_text(json.dumps([1, 2]))
+        return [f"files={bad}"], f"{bad}: not a result file (no 'metrics' object)"
+    if case == "text_metric":
+        bad.write_text(json.dumps({"metrics": {"test/rmse": "1.0"}}))
+        return [f"files={bad}"], f"{bad}: metric test/rmse is not a number"
+    if case == "same_seed":
+        bad = tmp_path / "other" / "r_seed0.json"
+        bad.parent.mkdir()
+        bad.write_text(json.dumps({"command": "fit seed=0", "metrics": {"test/rmse": 2.0}}))
+        return [f"files=[{good},{bad}]"], f"{bad}: seed 0 of r is also {good}"
+    if case == "seed_disagrees":
+        bad.write_text(json.dumps({"command": "fit seed=3", "metrics": {"test/rmse": 2.0}}))
+        return [f"files={bad}"], f"{bad}: the seed differs between its command (3) and its name (1)"
+    if case == "filter":
+        return [f"files={good}", "model_name=gru"], "model_name=gru: a filter of the store's runs"
+    if case == "empty_list":
+        return ["files=[]"], "files=[]: expected a path or glob"
+    raise AssertionError(case)
+
+
+@pytest.mark.parametrize("case", ["missing", "no_match", "malformed", "no_metrics", "text_metric", "same_seed",
+                                  "seed_disagrees", "filter", "empty_list"])
+def test_bad_result_files(tmp_path, case):
+    args, fragment = _bad_result_files(tmp_path, case)
+    line = one_error_line(run_cli_here(["aggregate", *args, f"hydra.run.dir={tmp_path / 'agg'}"], tmp_path))
+    assert fragment in line, line
+
+
 def test_sequence_named_but_absent(tmp_path, clean_root):
     line = one_error_line(run_fit(["data=mcd", "+data.subdir=sim", "data.train=[a,zzz]", "data.test=[b]",
                                    f"hydra.run.dir={tmp_path / 'run'}"], tmp_path, {"ULOC_DATA_DIR": str(clean_root)}))

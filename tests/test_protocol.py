@@ -110,3 +110,51 @@ def test_frame_g_scores_use_the_transform():
     assert cov["test/frac_uncovered"] == pytest.approx(1 / 3)
     assert cov["test/rmse_covered"] == pytest.approx(np.sqrt(0.5))
     assert cov["test/rmse_uncovered"] == pytest.approx(2.0)
+
+
+def _result_file(path: Path, metrics: dict, command: str = "", **extra) -> Path:
+    import json
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"command": command, "metrics": metrics, **extra}))
+    return path
+
+
+def test_aggregate_reads_committed_result_files(tmp_path):
+    """``aggregate files=`` gives the store's table from result files: one column per file name less
+    its seed, mean ± std over the seeds, the seeds read from the command or a ``seed`` field."""
+    import pandas as pd
+    from conftest import run_cli_here
+
+    res = tmp_path / "results"
+    _result_file(res / "d1" / "mcd_a_seed0.json", {"test/rmse": 1.0, "test/rmse/s1": 2.0, "epoch": 3},
+                 "python -m uloc fit model=gru data.seed=9 seed=0")
+    _result_file(res / "d2" / "mcd_a_seed1.json", {"test/rmse": 3.0, "test/rmse/s1": 4.0}, "fit seed=1 x=2")
+    _result_file(res / "d2" / "go_b.json", {"test/rmse": 7.5, "test/rmse_G": 8.0}, "baseline method=go")
+    _result_file(res / "d2" / "mcd_c_seed4.json", {"test/rmse_cm": 3.25}, "fit", seed=4)
+    out = run_cli_here(["aggregate", f"files=[{res}/d*/mcd_a_seed*.json,{res}/d2/go_b.json,{res}/d2/mcd_c_seed4.json]",
+                        "seeds=[0,1,2]", f"hydra.run.dir={tmp_path / 'agg'}"], tmp_path)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "mcd_a: 2 result file(s), seeds 0,1; MISSING seeds 2" in out.stdout
+    assert "go_b" in out.stdout and "mcd_c" not in out.stdout  # seed 4 is not in seeds=[0,1,2]
+    md = (tmp_path / "agg" / "aggregate.md").read_text()
+    assert "| sequence | go_b [seeds -] | mcd_a [seeds 0,1] |" in md and "| s1 |  | 3.00 ± 1.41 |" in md
+    assert "| overall | 7.50 | 2.00 ± 1.41 |" in md
+    csv = pd.read_csv(tmp_path / "agg" / "aggregate.csv")
+    row = csv[(csv.model == "mcd_a") & (csv.metric == "test/rmse")].iloc[0]
+    assert row["mean"] == pytest.approx(2.0) and row["n"] == 2 and "epoch" not in set(csv.metric)
+    out = run_cli_here(["aggregate", f"files={res}/d2/mcd_c_seed4.json", f"hydra.run.dir={tmp_path / 'agg2'}"],
+                       tmp_path)
+    assert out.returncode == 0 and "| overall | 3.25 |" in (tmp_path / "agg2" / "aggregate.md").read_text()
+
+
+def test_committed_result_files_are_readable():
+    """Every committed result file (results/<date>/*.json, which back the README's numbers) reads
+    as one: test metrics as numbers, at most one file per seed and group."""
+    from uloc.evaluation.aggregate import read_result_files
+
+    root = Path(__file__).resolve().parents[1] / "results"
+    files = sorted(root.glob("*/*.json"))
+    assert files, root
+    results = read_result_files([str(f) for f in files])
+    assert len(results) == len(files) and all(r["metrics"] for r in results)

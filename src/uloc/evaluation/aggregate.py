@@ -1,5 +1,6 @@
 """Seed averaging from the MLflow store: mean ± std over seeds per test metric, written as CSV and
-Markdown and logged to an MLflow parent run whose children are the seeds' runs.
+Markdown and logged to an MLflow parent run whose children are the seeds' runs. The same table
+from committed result files (``results/<date>/<name>.json``), for runs whose store is elsewhere.
 
 Seed averaging lives outside one Trainer (a Lightning callback sees one run): a Hydra multirun
 callback aggregates a sweep when it ends, and ``python -m uloc aggregate`` / ``report`` aggregate
@@ -8,8 +9,12 @@ whatever runs the store holds (some seeds run earlier, other launchers).
 
 from __future__ import annotations
 
+import glob
+import json
 import logging
+import numbers
 import os
+import re
 import uuid
 from pathlib import Path
 
@@ -94,8 +99,9 @@ def markdown_table(summary: pd.DataFrame, base: str = "test/rmse") -> str:
     part = summary[summary.metric.str.fullmatch(rf"{base}(/[^/]+)?")]
     if part.empty:
         return f"(no {base} metrics)"
+    labelled = (part.label_source != "") | (part.tags != "")
     part = part.assign(sequence=part.metric.str.slice(len(base) + 1).replace("", "overall"),
-                       column=part.model + " (" + part.label_source + ", " + part.tags + ")")
+                       column=part.model.where(~labelled, part.model + " (" + part.label_source + ", " + part.tags + ")"))
     cell = part.apply(lambda r: f"{r['mean']:.2f} ± {r['std']:.2f}" if r["n"] > 1 and np.isfinite(r["std"])
                       else f"{r['mean']:.2f}", axis=1)
     table = part.assign(cell=cell).pivot_table(index="sequence", columns="column", values="cell", aggfunc="first")
@@ -241,6 +247,98 @@ def aggregate(tracking_uri: str, experiment: str, filters: dict, out_dir: Path, 
     print(f"[uloc] aggregate: {files[0]} and {files[1]}", flush=True)
     print(files[1].read_text(), flush=True)
     return summary, runs
+
+
+def result_group(path: str) -> str:
+    """The column a result file belongs to: its name without the seed part
+    (``mcd_bilstm_2ep_seed3.json`` → ``mcd_bilstm_2ep``)."""
+    return re.sub(r"[_-]seed\d+$", "", Path(path).stem)
+
+
+def read_result_files(patterns: list[str]) -> list[dict]:
+    """The result files matching ``patterns`` (paths or globs), each as ``{"path", "group", "seed",
+    "metrics"}`` (its ``test/`` metrics).
+
+    A result file is a JSON object with the run's ``metrics`` (as its ``metrics.json`` wrote them)
+    and the ``command`` that produced it; the seed is its ``seed`` field, else the command's
+    ``seed=<n>``, else the name's ``_seed<n>``, else None (a run without a seed, e.g. GO alone);
+    where two of them name a seed they must agree. Files of one group (the name
+    less its ``_seed<n>``) are seeds of one configuration, so a seed may appear once per group."""
+    paths: list[str] = []
+    for pattern in patterns:
+        found = sorted(glob.glob(pattern)) if glob.has_magic(pattern) else [pattern]
+        if not found:
+            raise ULocError(f"aggregate: files={pattern}: no file matches")
+        paths += [p for p in found if p not in paths]
+    out, seen = [], {}
+    for path in paths:
+        try:
+            data = json.loads(Path(path).read_text())
+        except FileNotFoundError:
+            raise ULocError(f"{path}: no such result file") from None
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ULocError(f"{path}: not a result file ({type(exc).__name__}: {str(exc).splitlines()[0]})") from None
+        metrics = data.get("metrics") if isinstance(data, dict) else None
+        if not isinstance(metrics, dict):
+            raise ULocError(f"{path}: not a result file (no 'metrics' object)")
+        test = {k: v for k, v in metrics.items() if k.startswith("test/")}
+        bad = [k for k, v in test.items() if isinstance(v, bool) or not isinstance(v, numbers.Real)]
+        if bad or not test:
+            raise ULocError(f"{path}: " + (f"metric {bad[0]} is not a number" if bad else "no test/ metrics"))
+        field = data.get("seed")
+        if field is not None and (isinstance(field, bool) or not isinstance(field, int)):
+            raise ULocError(f"{path}: seed {field!r} is not an integer")
+        command = re.search(r"(?<![\w.])seed=(\d+)\b", str(data.get("command", "")))
+        name = re.search(r"[_-]seed(\d+)$", Path(path).stem)
+        named = {"its 'seed' field": field, "its command": int(command.group(1)) if command else None,
+                 "its name": int(name.group(1)) if name else None}
+        named = {k: v for k, v in named.items() if v is not None}
+        if len(set(named.values())) > 1:
+            raise ULocError(f"{path}: the seed differs between " + " and ".join(f"{k} ({v})" for k, v in named.items()))
+        seed = next(iter(named.values()), None)
+        group = result_group(path)
+        if (group, seed) in seen:
+            which = "no seed" if seed is None else f"seed {seed}"
+            raise ULocError(f"{path}: {which} of {group} is also {seen[group, seed]}; one file per seed")
+        seen[group, seed] = path
+        out.append({"path": path, "group": group, "seed": seed, "metrics": {k: float(v) for k, v in test.items()}})
+    return out
+
+
+def aggregate_files(patterns: list[str], out_dir: Path, seeds: list[int] | None = None,
+                    title: str = "Result files") -> pd.DataFrame:
+    """Mean ± std over the seeds of committed result files, one column per group (file name less
+    its seed): the store's ``aggregate`` table (``aggregate.csv``/``.md`` in ``out_dir``) without
+    the store."""
+    results = read_result_files(patterns)
+    if seeds is not None:
+        results = [r for r in results if r["seed"] is None or r["seed"] in seeds]  # a run without a seed stays
+        if not results:
+            raise ULocError(f"aggregate: none of the result files has a seed in seeds={seeds}")
+    rows = [{"model": r["group"], "data": "", "label_source": "", "tags": "", "ablation": "", "metric": k,
+             "value": v, "seed": -1 if r["seed"] is None else r["seed"]}
+            for r in results for k, v in r["metrics"].items()]
+    summary = (pd.DataFrame(rows).groupby([*GROUP_TAGS, "metric"], sort=True)
+               .agg(mean=("value", "mean"),
+                    std=("value", lambda v: float(np.std(v, ddof=1)) if len(v) > 1 else float("nan")),
+                    n=("value", "size"),
+                    seeds=("seed", lambda s: ",".join("-" if x < 0 else str(x) for x in sorted(s))))
+               .reset_index())
+    for group in dict.fromkeys(r["group"] for r in results):
+        members = [r for r in results if r["group"] == group]
+        found = sorted(r["seed"] for r in members if r["seed"] is not None)
+        missing = sorted(set(seeds or []) - set(found))
+        keys = [set(r["metrics"]) for r in members]
+        uneven = set.union(*keys) - set.intersection(*keys)
+        print(f"[uloc] aggregate {group}: {len(members)} result file(s), seeds "
+              + (",".join(map(str, found)) or "none")
+              + (f"; MISSING seeds {','.join(map(str, missing))}" if missing else "")
+              + (f"; {len(uneven)} metrics not in every file, e.g. {sorted(uneven)[0]}" if uneven else ""),
+              flush=True)
+    files = write_outputs(summary, out_dir, title)
+    print(f"[uloc] aggregate: {files[0]} and {files[1]}", flush=True)
+    print(files[1].read_text(), flush=True)
+    return summary
 
 
 class AggregateSeeds(Callback):

@@ -7,7 +7,7 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 
 from uloc.errors import ULocError
-from uloc.evaluation.aggregate import GROUP_TAGS, aggregate
+from uloc.evaluation.aggregate import GROUP_TAGS, aggregate, aggregate_files
 
 #: config key of each tag filter (``model``/``data`` are config groups, so the filters are named apart)
 FILTER_KEYS = {"model": "model_name", "data": "data_name", "label_source": "label_source", "tags": "tags",
@@ -29,8 +29,27 @@ def _seeds(cfg: DictConfig):
         raise ULocError(f"seeds={seeds}: expected a list of integers, e.g. seeds=[0,1,2]") from None
 
 
+def _files(cfg: DictConfig) -> list[str] | None:
+    files = cfg.get("files")
+    if files is None:
+        return None
+    files = OmegaConf.to_container(files) if OmegaConf.is_list(files) else [files]
+    if not files or not all(isinstance(f, str) and f for f in files):
+        raise ULocError(f"files={files}: expected a path or glob of result files, or a list of them, "
+                        "e.g. files='results/2026-12-14/mcd_bilstm_2ep_seed*.json'")
+    return files
+
+
 def aggregate_task(cfg: DictConfig):
-    """Mean ± std over the seeds of the matching runs; a parent run with the seeds as children."""
+    """Mean ± std over the seeds of the matching runs; a parent run with the seeds as children.
+    With ``files=``: over those committed result files instead of the store's runs."""
+    files = _files(cfg)
+    if files is not None:
+        used = [f"{key}={cfg.get(key)}" for key in FILTER_KEYS.values() if cfg.get(key) is not None]
+        if used:
+            raise ULocError(f"{used[0]}: a filter of the store's runs; with files= the files are the selection")
+        summary = aggregate_files(files, Path(str(cfg.paths.output_dir)), _seeds(cfg))
+        return {}, {"summary": summary, "runs": []}
     summary, runs = aggregate(str(cfg.tracking_uri), str(cfg.experiment_name), _filters(cfg),
                               Path(str(cfg.paths.output_dir)), _seeds(cfg),
                               title=" ".join(f"{k}={v}" for k, v in _filters(cfg).items() if v) or "all runs")
