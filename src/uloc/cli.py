@@ -36,7 +36,8 @@ VERBS = {
     "ingest": ("uloc.tasks.ingest", "ingest_task",
                "ROS bags -> packed CSV: ingest bag=<file|folder> poses=<pose file> out=<csv>"),
     "aggregate": ("uloc.tasks.aggregate", "aggregate_task",
-                  "mean ± std over seeds from the MLflow store: aggregate model_name=mamba data_name=mcd"),
+                  "mean ± std over seeds from the MLflow store (aggregate model_name=mamba data_name=mcd) "
+                  "or from result files (aggregate files='results/<date>/<name>_seed*.json')"),
     "report": ("uloc.tasks.aggregate", "report_task", "the results table from the MLflow store: report data_name=mcd"),
     "breakdown": ("uloc.tasks.breakdown", "breakdown",
                   "where a run's error comes from: RMSE per time segment of predictions=<predictions.csv>"),
