@@ -84,12 +84,16 @@ def summarize(runs: list) -> pd.DataFrame:
                              "value": value, "seed": int(run.data.tags.get("seed", -1)), "run_id": run.info.run_id})
     if not rows:
         return pd.DataFrame(columns=[*GROUP_TAGS, "metric", "mean", "std", "n", "seeds"])
-    frame = pd.DataFrame(rows)
-    out = (frame.groupby([*GROUP_TAGS, "metric"], sort=True)
-           .agg(mean=("value", "mean"), std=("value", lambda v: float(np.std(v, ddof=1)) if len(v) > 1 else float("nan")),
-                n=("value", "size"), seeds=("seed", lambda s: ",".join(str(x) for x in sorted(s))))
-           .reset_index())
-    return out
+    return seed_stats(pd.DataFrame(rows))
+
+
+def seed_stats(frame: pd.DataFrame, seed_label=str) -> pd.DataFrame:
+    """Per group and metric of a long frame (group tags, ``metric``, ``value``, ``seed``): mean,
+    std over seeds (ddof=1), n and the seeds (each written by ``seed_label``)."""
+    return (frame.groupby([*GROUP_TAGS, "metric"], sort=True)
+            .agg(mean=("value", "mean"), std=("value", lambda v: float(np.std(v, ddof=1)) if len(v) > 1 else float("nan")),
+                 n=("value", "size"), seeds=("seed", lambda s: ",".join(seed_label(x) for x in sorted(s))))
+            .reset_index())
 
 
 def markdown_table(summary: pd.DataFrame, base: str = "test/rmse") -> str:
@@ -244,15 +248,24 @@ def aggregate(tracking_uri: str, experiment: str, filters: dict, out_dir: Path, 
     if parent:
         pid = log_parent(client, experiment, runs, summary, files, f"aggregate-{title}")
         print(f"[uloc] MLflow parent run {pid} with {len(runs)} child runs", flush=True)
+    show_outputs(files)
+    return summary, runs
+
+
+def show_outputs(files: tuple[Path, Path]) -> None:
+    """Print where the table went, then the Markdown table itself."""
     print(f"[uloc] aggregate: {files[0]} and {files[1]}", flush=True)
     print(files[1].read_text(), flush=True)
-    return summary, runs
+
+
+#: a result file name's seed part (``..._seed3``)
+NAME_SEED = re.compile(r"[_-]seed(\d+)$")
 
 
 def result_group(path: str) -> str:
     """The column a result file belongs to: its name without the seed part
     (``mcd_bilstm_2ep_seed3.json`` → ``mcd_bilstm_2ep``)."""
-    return re.sub(r"[_-]seed\d+$", "", Path(path).stem)
+    return NAME_SEED.sub("", Path(path).stem)
 
 
 def read_result_files(patterns: list[str]) -> list[dict]:
@@ -289,7 +302,7 @@ def read_result_files(patterns: list[str]) -> list[dict]:
         if field is not None and (isinstance(field, bool) or not isinstance(field, int)):
             raise ULocError(f"{path}: seed {field!r} is not an integer")
         command = re.search(r"(?<![\w.])seed=(\d+)\b", str(data.get("command", "")))
-        name = re.search(r"[_-]seed(\d+)$", Path(path).stem)
+        name = NAME_SEED.search(Path(path).stem)
         named = {"its 'seed' field": field, "its command": int(command.group(1)) if command else None,
                  "its name": int(name.group(1)) if name else None}
         named = {k: v for k, v in named.items() if v is not None}
@@ -318,12 +331,7 @@ def aggregate_files(patterns: list[str], out_dir: Path, seeds: list[int] | None 
     rows = [{"model": r["group"], "data": "", "label_source": "", "tags": "", "ablation": "", "metric": k,
              "value": v, "seed": -1 if r["seed"] is None else r["seed"]}
             for r in results for k, v in r["metrics"].items()]
-    summary = (pd.DataFrame(rows).groupby([*GROUP_TAGS, "metric"], sort=True)
-               .agg(mean=("value", "mean"),
-                    std=("value", lambda v: float(np.std(v, ddof=1)) if len(v) > 1 else float("nan")),
-                    n=("value", "size"),
-                    seeds=("seed", lambda s: ",".join("-" if x < 0 else str(x) for x in sorted(s))))
-               .reset_index())
+    summary = seed_stats(pd.DataFrame(rows), seed_label=lambda x: "-" if x < 0 else str(x))
     for group in dict.fromkeys(r["group"] for r in results):
         members = [r for r in results if r["group"] == group]
         found = sorted(r["seed"] for r in members if r["seed"] is not None)
@@ -335,9 +343,7 @@ def aggregate_files(patterns: list[str], out_dir: Path, seeds: list[int] | None 
               + (f"; MISSING seeds {','.join(map(str, missing))}" if missing else "")
               + (f"; {len(uneven)} metrics not in every file, e.g. {sorted(uneven)[0]}" if uneven else ""),
               flush=True)
-    files = write_outputs(summary, out_dir, title)
-    print(f"[uloc] aggregate: {files[0]} and {files[1]}", flush=True)
-    print(files[1].read_text(), flush=True)
+    show_outputs(write_outputs(summary, out_dir, title))
     return summary
 
 
