@@ -92,6 +92,10 @@ def test_resume_after_sigkill_gives_the_same_metrics(tmp_path):
     a = json.loads((tmp_path / "ref" / "metrics.json").read_text())
     b = json.loads((run / "metrics.json").read_text())
     assert a == b
+    # its record names the command that computes the same run, without the resume, and says it resumed
+    ref_info, info = (json.loads((d / "run.json").read_text()) for d in (tmp_path / "ref", run))
+    assert info["command"] == ref_info["command"] and "ckpt_path" not in info["command"]
+    assert info["resumed"] is True and ref_info["resumed"] is False
     # the resumed fit continued the killed run in MLflow: one run for it, finished
     mlflow.set_tracking_uri(os.environ["MLFLOW_TRACKING_URI"])
     runs = mlflow.search_runs(experiment_names=["uloc"], output_format="list")

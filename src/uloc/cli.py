@@ -38,6 +38,8 @@ VERBS = {
     "aggregate": ("uloc.tasks.aggregate", "aggregate_task",
                   "mean ± std over seeds from the MLflow store (aggregate model_name=mamba data_name=mcd) "
                   "or from result files (aggregate files='results/<date>/<name>_seed*.json')"),
+    "record": ("uloc.tasks.record", "record",
+               "a finished run folder as a result file: record run=<folder> out=results/<date>/<name>.json"),
     "report": ("uloc.tasks.aggregate", "report_task", "the results table from the MLflow store: report data_name=mcd"),
     "breakdown": ("uloc.tasks.breakdown", "breakdown",
                   "where a run's error comes from: RMSE per time segment of predictions=<predictions.csv>"),

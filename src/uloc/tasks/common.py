@@ -486,7 +486,7 @@ def make_plots(out: Path, model: UWBLocalizer, dm: UWBDataModule, mlf) -> list[P
 
 
 def finish_test(cfg, model: UWBLocalizer, dm: UWBDataModule, loggers, extra: dict | None = None) -> dict:
-    """Print the table, write metrics.json and predictions.csv, log them to MLflow (on the
+    """Print the table, write metrics.json, run.json and predictions.csv, log them to MLflow (on the
     global-zero process; DDP workers return the metrics, which hold every rank's windows)."""
     metrics = dict(model.test_results)
     if not is_global_zero():
@@ -511,9 +511,12 @@ def finish_test(cfg, model: UWBLocalizer, dm: UWBDataModule, loggers, extra: dic
               f"test windows farther than {dm.coverage_radius:g} m from every training position")
     print(f"[uloc] metrics: {metrics_path}", flush=True)
     mlf = mlflow_logger(loggers)
+    from uloc.tasks.record import write_run_info
+
+    info_path = write_run_info(out, cfg, mlf)
     plots = make_plots(out / "plots", model, dm, mlf)
     if mlf is not None:
-        for path in (metrics_path, pred_path):
+        for path in (metrics_path, info_path, pred_path):
             if path is not None:
                 mlf.experiment.log_artifact(mlf.run_id, str(path))
         for path in plots:

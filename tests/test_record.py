@@ -1,0 +1,77 @@
+"""``record``: a run folder's metrics and provenance as a result file that ``aggregate`` reads."""
+
+from __future__ import annotations
+
+import json
+
+from conftest import TINY_SIM, compose_cfg, run_cli_here
+
+from uloc.evaluation.aggregate import read_result_files
+
+
+def test_fit_writes_run_json_and_record_makes_a_result_file(tmp_path):
+    run = tmp_path / "run"
+    fit = run_cli_here(["fit", "model=gru", *TINY_SIM, "trainer.max_epochs=2", "seed=2", f"hydra.run.dir={run}"],
+                       tmp_path)
+    assert fit.returncode == 0, fit.stderr[-2000:]
+    info = json.loads((run / "run.json").read_text())
+    # the command a reader can paste: the verb and the overrides, not where the outputs went
+    assert info["command"] == " ".join(["python -m uloc fit model=gru", *TINY_SIM, "trainer.max_epochs=2", "seed=2"])
+    assert info["resumed"] is False and info["threads"] >= 1 and "cores" in info["machine"]
+    assert info["code"]  # a commit in a checkout, else the package version
+    assert len(info["history"]["val/rmse"]) == 2 and len(info["history"]["train/epoch_time_s"]) == 2
+    assert info["mlflow"]["run_id"] and info["mlflow"]["experiment"] == "uloc"
+
+    out = tmp_path / "results" / "sim_gru_seed2.json"
+    rec = run_cli_here(["record", f"run={run}", f"out={out}", "note=why", f"hydra.run.dir={tmp_path / 'r'}"], tmp_path)
+    assert rec.returncode == 0, rec.stderr[-2000:]
+    data = json.loads(out.read_text())
+    assert data["metrics"] == json.loads((run / "metrics.json").read_text())
+    assert data["command"] == info["command"] and data["note"] == "why" and "history" not in data
+    assert data["val_rmse_per_epoch"] == [round(v, 4) for v in info["history"]["val/rmse"]]
+    assert data["best_checkpoint"] == f"best-{data['best_epoch']:03d}.ckpt"
+    (result,) = read_result_files([str(out)])
+    assert result["seed"] == 2 and result["group"] == "sim_gru"
+
+    # an existing result file is not replaced unless asked
+    again = run_cli_here(["record", f"run={run}", f"out={out}", f"hydra.run.dir={tmp_path / 'r2'}"], tmp_path)
+    assert again.returncode == 1 and "exists (overwrite=true to replace it)" in again.stderr
+    assert json.loads(out.read_text())["note"] == "why"
+    # a name whose seed contradicts the command's is refused, naming the file, and nothing is written
+    wrong = tmp_path / "results" / "sim_gru_seed5.json"
+    bad = run_cli_here(["record", f"run={run}", f"out={wrong}", f"hydra.run.dir={tmp_path / 'r3'}"], tmp_path)
+    assert bad.returncode == 1 and f"out={wrong}: the seed differs" in bad.stderr and not wrong.exists()
+    assert sorted(p.name for p in out.parent.iterdir()) == ["sim_gru_seed2.json"]
+
+
+def test_record_bad_run_folders_one_line(tmp_path):
+    run = tmp_path / "run"
+
+    def record(arg, out="x.json"):
+        done = run_cli_here(["record", arg, f"out={tmp_path / out}", f"hydra.run.dir={tmp_path / 'r'}"], tmp_path)
+        assert done.returncode == 1 and len(done.stderr.strip().splitlines()) == 1, done.stderr
+        return done.stderr
+
+    assert "no such run folder" in record(f"run={tmp_path / 'nope'}")
+    run.mkdir()
+    assert "metrics.json: no metrics.json (not a finished run folder: run did not reach its test)" in record(f"run={run}")
+    (run / "metrics.json").write_text(json.dumps({"test/rmse": 1.0}))
+    assert "run.json: no run.json" in record(f"run={run}")
+    (run / "run.json").write_text('{"command": "python -m uloc fit", ')
+    assert "run.json: not a run.json (JSONDecodeError" in record(f"run={run}")
+    (run / "run.json").write_text(json.dumps({"command": "python -m uloc fit"}))
+    assert "a result file is a .json file" in record(f"run={run}", "x.txt")
+    assert "run.json: lacks code, machine" in record(f"run={run}")
+    (run / "run.json").write_text(json.dumps({"command": None, "code": "abc", "machine": "m"}))
+    assert "run.json: no command (the run was started from Python" in record(f"run={run}")
+    assert not (tmp_path / "x.json").exists()
+
+
+def test_run_started_from_python_has_no_command(tmp_path):
+    """A task called with a composed config has no command line: run.json says so (None), and
+    without a logger it has no MLflow run or learning curve."""
+    from uloc.tasks import fit
+
+    fit(compose_cfg(tmp_path, ["model=rnn", *TINY_SIM, "logger=none"]))
+    info = json.loads((tmp_path / "out" / "run.json").read_text())
+    assert info["command"] is None and "mlflow" not in info and "history" not in info and info["machine"]
