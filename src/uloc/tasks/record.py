@@ -159,10 +159,10 @@ def result_record(run: Path, note: str | None = None) -> dict:
     record = {k: v for k, v in info.items() if k != "history"}
     if note:
         record["note"] = str(note)
-    best = sorted(p.name for p in (run / "checkpoints").glob("best-*.ckpt"))
-    if best:
-        record["best_checkpoint"] = best[-1]
-        epoch = best[-1][len("best-"):-len(".ckpt")].split("-")[0]
+    best = [p.name for p in (run / "checkpoints").glob("best-*.ckpt")]
+    if len(best) == 1:  # fit keeps the one best by validation (save_top_k=1), the one it tested
+        record["best_checkpoint"] = best[0]
+        epoch = best[0][len("best-"):-len(".ckpt")].split("-")[0]
         if epoch.isdigit():
             record["best_epoch"] = int(epoch)
     history = info.get("history") or {}
