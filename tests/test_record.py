@@ -75,3 +75,21 @@ def test_run_started_from_python_has_no_command(tmp_path):
     fit(compose_cfg(tmp_path, ["model=rnn", *TINY_SIM, "logger=none"]))
     info = json.loads((tmp_path / "out" / "run.json").read_text())
     assert info["command"] is None and "mlflow" not in info and "history" not in info and info["machine"]
+
+
+def test_code_version_outside_a_checkout(tmp_path, monkeypatch):
+    """A copy of the package that git does not track (an install, even inside a checkout) gives
+    the package version, never the commit of whatever repository encloses it."""
+    import subprocess
+
+    import uloc
+    from uloc.tasks.record import code_version
+
+    subprocess.run(["git", "init", "-q", str(tmp_path)], check=True)
+    subprocess.run(["git", "-C", str(tmp_path), "-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q",
+                    "--allow-empty", "-m", "other project"], check=True)  # HEAD exists: rev-parse would succeed
+    copy = tmp_path / "venv" / "uloc"
+    copy.mkdir(parents=True)
+    (copy / "__init__.py").write_text("")
+    monkeypatch.setattr(uloc, "__file__", str(copy / "__init__.py"))
+    assert code_version() == f"uloc {uloc.__version__}"

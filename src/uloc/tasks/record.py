@@ -58,7 +58,8 @@ def machine_description() -> str:
 
 def code_version() -> str:
     """The git commit of the source this process runs (``<sha> + uncommitted changes`` where
-    ``src/uloc`` differs from it), else ``uloc <version>`` (an installed package, no checkout)."""
+    ``src/uloc`` differs from it), else ``uloc <version>`` (an installed copy, e.g. in a virtual
+    environment, even one inside a checkout)."""
     import uloc
 
     package = Path(uloc.__file__).resolve().parent
@@ -68,6 +69,7 @@ def code_version() -> str:
                               timeout=30, check=True).stdout.strip()
 
     try:
+        git("ls-files", "--error-unmatch", "__init__.py")  # a checkout of uloc, not a copy inside another repo
         sha = git("rev-parse", "HEAD")
         dirty = git("status", "--porcelain", "--untracked-files=no", "--", ".")
     except (OSError, subprocess.SubprocessError):
