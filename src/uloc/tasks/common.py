@@ -445,8 +445,30 @@ def format_uncertainty(metrics: dict[str, float], unit: str, prefix: str = "test
             f"sharpness (RMS σ) {m['sharpness']:.3f} {unit}")
 
 
-def make_plots(out: Path, model: UWBLocalizer, dm: UWBDataModule, mlf) -> list[Path]:
-    """Trajectory, error-CDF and curve figures; a plotting problem is logged, never fatal."""
+#: the per-epoch metrics read back from MLflow once a run is tested: the curves figure's and
+#: run.json's learning curve
+HISTORY_KEYS = ("train/loss", "val/rmse", "val/rmse_cm", "train/lr", "train/epoch_time_s")
+
+
+def metric_history(mlf) -> dict[str, list[tuple[int, float]]]:
+    """Each of HISTORY_KEYS the run logged, as its (step, value) pairs in step order; {} without
+    MLflow. A store that fails here is logged, never fatal: the curves are a convenience."""
+    if mlf is None:
+        return {}
+    try:
+        history = {k: [(m.step, m.value) for m in sorted(mlf.experiment.get_metric_history(mlf.run_id, k),
+                                                         key=lambda m: (m.step, m.timestamp))]
+                   for k in HISTORY_KEYS}
+    except Exception as exc:
+        log.warning("no learning curve from MLflow: %s: %s", type(exc).__name__, exc)
+        return {}
+    return {k: v for k, v in history.items() if v}
+
+
+def make_plots(out: Path, model: UWBLocalizer, dm: UWBDataModule,
+               history: dict[str, list[tuple[int, float]]]) -> list[Path]:
+    """Trajectory, error-CDF and curve figures (``history``: :func:`metric_history`'s); a
+    plotting problem is logged, never fatal."""
     from uloc.evaluation import plots
 
     pred = model.test_predictions
@@ -473,12 +495,9 @@ def make_plots(out: Path, model: UWBLocalizer, dm: UWBDataModule, mlf) -> list[P
             curve = reliability_curve(pred_mid - label_mid, var)
             paths.append(reliability_plot(out / "reliability.png", {"Gaussian head": curve},
                                           f"{model.hparams.get('name', '')} on {dm.name}: calibration"))
-        if mlf is not None:
-            history = {k: [(m.step, m.value) for m in mlf.experiment.get_metric_history(mlf.run_id, k)]
-                       for k in ("train/loss", "val/rmse", "val/rmse_cm", "train/lr")}
-            curve = plots.curves(out, history)
-            if curve is not None:
-                paths.append(curve)
+        curve = plots.curves(out, history)
+        if curve is not None:
+            paths.append(curve)
         return paths
     except Exception as exc:  # figures are a convenience: never lose a run's results over them
         log.warning("plots skipped: %s: %s", type(exc).__name__, exc)
@@ -513,8 +532,9 @@ def finish_test(cfg, model: UWBLocalizer, dm: UWBDataModule, loggers, extra: dic
     mlf = mlflow_logger(loggers)
     from uloc.tasks.record import write_run_info
 
-    info_path = write_run_info(out, cfg, mlf)
-    plots = make_plots(out / "plots", model, dm, mlf)
+    history = metric_history(mlf)
+    info_path = write_run_info(out, cfg, mlf, history)
+    plots = make_plots(out / "plots", model, dm, history)
     if mlf is not None:
         for path in (metrics_path, info_path, pred_path):
             if path is not None:

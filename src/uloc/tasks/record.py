@@ -36,7 +36,7 @@ log = logging.getLogger("uloc")
 #: overrides that say where outputs go, not what was computed: left out of the recorded command
 _PLACEMENT = ("hydra.run.dir=", "paths.output_dir=", "hydra.sweep.dir=", "hydra.sweep.subdir=", "hydra.job.chdir=")
 #: the learning-curve metrics kept in run.json (whichever the run logged)
-HISTORY_KEYS = ("val/rmse", "val/rmse_cm", "train/epoch_time_s")
+RUN_HISTORY_KEYS = ("val/rmse", "val/rmse_cm", "train/epoch_time_s")
 
 
 def machine_description() -> str:
@@ -102,8 +102,9 @@ def run_command(cfg: DictConfig, out: Path) -> tuple[str | None, bool]:
     return " ".join(["python -m uloc", verb, *kept]), resumed
 
 
-def write_run_info(out: Path, cfg: DictConfig, mlf=None) -> Path:
-    """Write ``out/run.json`` (see the module doc); ``mlf``: the run's MLflow logger, if any."""
+def write_run_info(out: Path, cfg: DictConfig, mlf=None, history: dict | None = None) -> Path:
+    """Write ``out/run.json`` (see the module doc); ``mlf``: the run's MLflow logger, if any;
+    ``history``: its metrics per epoch as ``uloc.tasks.common.metric_history`` read them."""
     import torch
 
     command, resumed = run_command(cfg, out)
@@ -115,19 +116,14 @@ def write_run_info(out: Path, cfg: DictConfig, mlf=None) -> Path:
                           "tracking_uri": str(mlf._tracking_uri)}
         try:
             start = mlf.experiment.get_run(mlf.run_id).data.tags.get("mlflow.source.git.commit")
-            history = {}
-            for key in HISTORY_KEYS:
-                values = [m.value for m in sorted(mlf.experiment.get_metric_history(mlf.run_id, key),
-                                                  key=lambda m: (m.step, m.timestamp))]
-                if values:
-                    history[key] = values
-        except Exception as exc:  # the learning curve is a convenience: never lose a run over it
-            log.warning("run.json: no learning curve from MLflow: %s: %s", type(exc).__name__, exc)
-            start, history = None, {}
+        except Exception as exc:  # provenance beyond the command is a convenience: never lose a run over it
+            log.warning("run.json: no start commit from MLflow: %s: %s", type(exc).__name__, exc)
+            start = None
         if start and not info["code"].startswith(start):
             info["code_at_start"] = start
-        if history:
-            info["history"] = history
+    curves = {k: [v for _, v in history[k]] for k in RUN_HISTORY_KEYS if (history or {}).get(k)}
+    if curves:
+        info["history"] = curves
     path = out / "run.json"
     path.write_text(json.dumps(info, indent=1) + "\n")
     return path
