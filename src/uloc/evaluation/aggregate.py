@@ -10,7 +10,6 @@ whatever runs the store holds (some seeds run earlier, other launchers).
 from __future__ import annotations
 
 import glob
-import json
 import logging
 import numbers
 import os
@@ -25,7 +24,7 @@ from hydra.experimental.callback import Callback
 from mlflow.entities import ViewType
 from omegaconf import DictConfig
 
-from uloc.errors import ULocError
+from uloc.errors import ULocError, read_json
 
 log = logging.getLogger("uloc")
 
@@ -285,12 +284,7 @@ def read_result_files(patterns: list[str]) -> list[dict]:
         paths += [p for p in found if p not in paths]
     out, seen = [], {}
     for path in paths:
-        try:
-            data = json.loads(Path(path).read_text())
-        except FileNotFoundError:
-            raise ULocError(f"{path}: no such result file") from None
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise ULocError(f"{path}: not a result file ({type(exc).__name__}: {str(exc).splitlines()[0]})") from None
+        data = read_json(path, "result file", "no such result file")
         metrics = data.get("metrics") if isinstance(data, dict) else None
         if not isinstance(metrics, dict):
             raise ULocError(f"{path}: not a result file (no 'metrics' object)")

@@ -29,7 +29,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig
 
-from uloc.errors import ULocError
+from uloc.errors import ULocError, read_json
 
 log = logging.getLogger("uloc")
 
@@ -130,13 +130,8 @@ def write_run_info(out: Path, cfg: DictConfig, mlf=None, history: dict | None = 
 
 
 def _read_json(path: Path, what: str) -> dict:
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        why = "did not reach its test" + (", or predates run.json" if what == "run.json" else "")
-        raise ULocError(f"{path}: no {what} (not a finished run folder: {path.parent.name} {why})") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ULocError(f"{path}: not a {what} ({type(exc).__name__}: {str(exc).splitlines()[0]})") from None
+    why = "did not reach its test" + (", or predates run.json" if what == "run.json" else "")
+    data = read_json(path, what, f"no {what} (not a finished run folder: {path.parent.name} {why})")
     if not isinstance(data, dict):
         raise ULocError(f"{path}: not a {what} (not a JSON object)")
     return data
