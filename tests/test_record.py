@@ -93,3 +93,19 @@ def test_code_version_outside_a_checkout(tmp_path, monkeypatch):
     (copy / "__init__.py").write_text("")
     monkeypatch.setattr(uloc, "__file__", str(copy / "__init__.py"))
     assert code_version() == f"uloc {uloc.__version__}"
+
+
+def test_metric_history_one_value_per_step():
+    """A resumed run that logged an epoch twice (killed between logging and saving it) keeps the
+    later value, so the per-epoch lists that run.json and the result file hold stay one per epoch."""
+    from types import SimpleNamespace
+
+    from uloc.tasks.common import metric_history
+
+    def metric(step, value, timestamp):
+        return SimpleNamespace(step=step, value=value, timestamp=timestamp)
+
+    logged = {"val/rmse": [metric(20, 3.0, 5), metric(10, 4.0, 1), metric(20, 2.5, 9), metric(30, 2.0, 12)]}
+    experiment = SimpleNamespace(get_metric_history=lambda run_id, key: logged.get(key, []))
+    history = metric_history(SimpleNamespace(experiment=experiment, run_id="r"))
+    assert history == {"val/rmse": [(10, 4.0), (20, 2.5), (30, 2.0)]}

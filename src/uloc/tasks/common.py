@@ -451,14 +451,21 @@ HISTORY_KEYS = ("train/loss", "val/rmse", "val/rmse_cm", "train/lr", "train/epoc
 
 
 def metric_history(mlf) -> dict[str, list[tuple[int, float]]]:
-    """Each of HISTORY_KEYS the run logged, as its (step, value) pairs in step order; {} without
-    MLflow. A store that fails here is logged, never fatal: the curves are a convenience."""
+    """Each of HISTORY_KEYS the run logged, as its (step, value) pairs in step order, one per
+    step: a run killed after logging an epoch but before saving it logs that epoch again when
+    resumed, and the later value is the one its checkpoint holds, so the list stays one entry
+    per epoch. {} without MLflow. A store that fails here is logged, never fatal: the curves are
+    a convenience."""
     if mlf is None:
         return {}
     try:
-        history = {k: [(m.step, m.value) for m in sorted(mlf.experiment.get_metric_history(mlf.run_id, k),
-                                                         key=lambda m: (m.step, m.timestamp))]
-                   for k in HISTORY_KEYS}
+        history = {}
+        for k in HISTORY_KEYS:
+            latest = {}  # step -> value, the last logged winning (sorted by time within a step)
+            for m in sorted(mlf.experiment.get_metric_history(mlf.run_id, k),
+                            key=lambda m: (m.step, m.timestamp)):
+                latest[m.step] = m.value
+            history[k] = sorted(latest.items())
     except Exception as exc:
         log.warning("no learning curve from MLflow: %s: %s", type(exc).__name__, exc)
         return {}
