@@ -109,3 +109,16 @@ def test_metric_history_one_value_per_step():
     experiment = SimpleNamespace(get_metric_history=lambda run_id, key: logged.get(key, []))
     history = metric_history(SimpleNamespace(experiment=experiment, run_id="r"))
     assert history == {"val/rmse": [(10, 4.0), (20, 2.5), (30, 2.0)]}
+
+
+def test_run_json_names_the_code_the_process_started_on(tmp_path, monkeypatch):
+    """A run of hours outlives commits: run.json names the commit its process started on (the CLI
+    notes it before the task), not the one the checkout is at when the run finishes."""
+    from uloc.tasks import fit, record
+
+    monkeypatch.setattr(record, "_CODE_AT_START", None)
+    monkeypatch.setattr(record, "code_version", lambda: "aaaa")
+    record.note_code_version()
+    monkeypatch.setattr(record, "code_version", lambda: "bbbb")  # the checkout moved on meanwhile
+    fit(compose_cfg(tmp_path, ["model=rnn", *TINY_SIM, "logger=none"]))
+    assert json.loads((tmp_path / "out" / "run.json").read_text())["code"] == "aaaa"

@@ -112,7 +112,10 @@ def check_group_choices(args: list[str]) -> None:
 def _run_task(module: str, func: str, cfg: DictConfig):
     import importlib
 
+    from uloc.tasks.record import note_code_version
+
     task = getattr(importlib.import_module(module), func)
+    note_code_version()
     try:
         metrics, _ = task(cfg)
         return metrics.get("test/rmse")

@@ -3,16 +3,16 @@
     python -m uloc record run=<run folder> out=results/<date>/<name>.json [note="..."]
 
 Every ``fit``, ``test``, ``baseline``, ``fuse`` and ``smooth`` run writes ``metrics.json`` and, beside
-it, ``run.json``: how the run came about (the command that reproduces it, the code's git commit,
-the machine, threads, MLflow run, when it finished, whether it was resumed) and its learning
-curve (validation RMSE and seconds per epoch, from the MLflow store). ``record`` joins the two
+it, ``run.json``: how the run came about (the command that reproduces it, the git commit of the
+code the process started on, the machine, threads, MLflow run, when it finished, whether it was
+resumed) and its learning curve (validation RMSE and seconds per epoch, from the MLflow store). ``record`` joins the two
 into one JSON file, ``{"command", "code", "machine", ..., "metrics"}``, which ``aggregate
 files=...`` reads (one column per file name less its ``_seed<n>``). The run folders hold
 checkpoints and predictions and stay where they ran; result files are small and are committed.
 
 Written here rather than taken from MLflow: MLflow's run holds the parameters, not the command
-line that a reader can paste, and its git tag is the commit at the run's start (kept, as
-``code_at_start``, where a resumed run finished on other code).
+line that a reader can paste, and its git tag is the commit at the run's first start (kept, as
+``code_at_start``, where a resumed run's last process ran other code).
 """
 
 from __future__ import annotations
@@ -57,7 +57,7 @@ def machine_description() -> str:
 
 
 def code_version() -> str:
-    """The git commit of the source this process runs (``<sha> + uncommitted changes`` where
+    """The git commit the package's checkout is at now (``<sha> + uncommitted changes`` where
     ``src/uloc`` differs from it), else ``uloc <version>`` (an installed copy, e.g. in a virtual
     environment, even one inside a checkout)."""
     import uloc
@@ -75,6 +75,18 @@ def code_version() -> str:
     except (OSError, subprocess.SubprocessError):
         return f"uloc {uloc.__version__}"
     return f"{sha} + uncommitted changes" if dirty else sha
+
+
+#: the code_version() of this process's source when its task started (note_code_version): the
+#: checkout may move on during a run of hours, the modules this process loaded do not
+_CODE_AT_START: str | None = None
+
+
+def note_code_version() -> None:
+    """Remember the code this process runs, at its start (the CLI calls this before a task), so
+    that run.json names it rather than whatever the checkout holds when the run finishes."""
+    global _CODE_AT_START
+    _CODE_AT_START = code_version()
 
 
 def run_command(cfg: DictConfig, out: Path) -> tuple[str | None, bool]:
@@ -108,7 +120,7 @@ def write_run_info(out: Path, cfg: DictConfig, mlf=None, history: dict | None = 
     import torch
 
     command, resumed = run_command(cfg, out)
-    info = {"command": command, "code": code_version(), "machine": machine_description(),
+    info = {"command": command, "code": _CODE_AT_START or code_version(), "machine": machine_description(),
             "threads": torch.get_num_threads(), "finished": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
             "resumed": resumed, "data_root": str(cfg.get("paths", {}).get("data_dir", "")) or None}
     if mlf is not None:
