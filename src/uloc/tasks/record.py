@@ -5,10 +5,11 @@
 Every ``fit``, ``test``, ``baseline``, ``fuse`` and ``smooth`` run writes ``metrics.json`` and, beside
 it, ``run.json``: how the run came about (the command that reproduces it, the git commit of the
 code the process started on, the machine, threads, MLflow run, when it finished, whether it was
-resumed) and its learning curve (validation RMSE and seconds per epoch, from the MLflow store). ``record`` joins the two
-into one JSON file, ``{"command", "code", "machine", ..., "metrics"}``, which ``aggregate
-files=...`` reads (one column per file name less its ``_seed<n>``). The run folders hold
-checkpoints and predictions and stay where they ran; result files are small and are committed.
+resumed) and its learning curve (validation RMSE and seconds per epoch, from the MLflow store).
+``record`` joins the two into one JSON file, ``{"command", "code", "machine", ..., "metrics"}``,
+which ``aggregate files=...`` reads (one column per file name less its ``_seed<n>``). The run
+folders hold checkpoints and predictions and stay where they ran; result files are small and
+are committed.
 
 Written here rather than taken from MLflow: MLflow's run holds the parameters, not the command
 line that a reader can paste, and its git tag is the commit at the run's first start (kept, as
