@@ -4,10 +4,10 @@ Why kernels besides the pure-PyTorch scan: profiling the compiled training step 
 project's 2-core machine) showed ~70 % of its time in inductor's kernels for the scan's backward
 (~14 ms per block), which cannot keep the reverse scan's sums over the states and over the
 channels in one pass; its kernels for the causal conv + SiLU wrote padded copies of the input.
-The hand-written kernels (one task per batch row and 16 channels, the channels as SIMD lanes,
-the states recomputed in the backward instead of stored; softplus, skip and gate fused in) take
-~1.2 ms forward and ~3 ms backward per block for the scan, ~0.2 / 0.3 ms for the conv: training
-~2x faster than the compiled pure-PyTorch model (README, Speed).
+The hand-written kernels (one task per batch row and 16 channels, 8 on x86-64 without AVX-512,
+the channels as SIMD lanes, the states recomputed in the backward instead of stored; softplus,
+skip and gate fused in) take ~1.2 ms forward and ~3 ms backward per block for the scan, ~0.2 /
+0.3 ms for the conv: training ~2x faster than the compiled pure-PyTorch model (README, Speed).
 
 They are built by ``torch.utils.cpp_extension`` with the C++ compiler that torch.compile needs
 on CPU anyway (plus ninja, a dependency), once per machine and CPU type, cached in
