@@ -19,11 +19,15 @@ REPO = Path(__file__).resolve().parents[1]
 if os.environ.get("PYTEST_XDIST_WORKER"):
     # ``nox -s test`` runs one pytest worker per core (pytest-xdist): one torch thread each, in
     # this process and in the ``python -m uloc`` processes it starts (ULOC_NUM_THREADS), instead of
-    # every worker using every core
+    # every worker using every core; BLAS too (numpy / scipy's, e.g. GO's solver called in-process:
+    # with each worker's BLAS on every core, the longest GO test ran ~10 % slower on 2 cores)
+    import scipy.linalg  # noqa: F401  (loads scipy's BLAS, so that the limit below reaches it)
+    import threadpoolctl
     import torch
 
     os.environ.setdefault("ULOC_NUM_THREADS", "1")
     torch.set_num_threads(1)
+    threadpoolctl.threadpool_limits(1)  # in this process only, not in the processes it starts
 
 
 def real_data_root() -> Path | None:
