@@ -158,11 +158,25 @@ def _bad_result_files(tmp_path: Path, case: str) -> tuple[list[str], str]:
         return [f"files={good}", "model_name=gru"], "model_name=gru: a filter of the store's runs"
     if case == "empty_list":
         return ["files=[]"], "files=[]: expected a path or glob"
+    if case.startswith("merge"):
+        other = tmp_path / "q_seed0.json"
+        other.write_text(json.dumps({"command": "fit seed=0", "metrics": {"test/rmse": 2.0}}))
+        if case == "merge_same_seed":  # seed 0 twice in one column
+            return [f"files=[{good},{other}]", "merge={rq: [r, q]}"], f"{other}: seed 0 of rq is also {good}"
+        if case == "merge_absent":
+            return [f"files={good}", "merge={rq: [r, zz]}"], "merge names zz, but no result file of that group"
+        if case == "merge_not_a_list":
+            return [f"files={good}", "merge={rq: r}"], "merge={rq: r}: expected a name and a list"
+        if case == "merge_twice":
+            return [f"files=[{good},{other}]", "merge={a: [r], b: [r, q]}"], "group r is merged into both a and b"
+        if case == "merge_no_files":
+            return ["merge={rq: [r, q]}"], "merge=: joins groups of result files, so it needs files="
     raise AssertionError(case)
 
 
 @pytest.mark.parametrize("case", ["missing", "no_match", "malformed", "no_metrics", "text_metric", "same_seed",
-                                  "seed_disagrees", "filter", "empty_list"])
+                                  "seed_disagrees", "filter", "empty_list", "merge_same_seed", "merge_absent",
+                                  "merge_not_a_list", "merge_twice", "merge_no_files"])
 def test_bad_result_files(tmp_path, case):
     args, fragment = _bad_result_files(tmp_path, case)
     line = one_error_line(run_cli_here(["aggregate", *args, f"hydra.run.dir={tmp_path / 'agg'}"], tmp_path))

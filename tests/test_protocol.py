@@ -146,6 +146,14 @@ def test_aggregate_reads_committed_result_files(tmp_path):
     out = run_cli_here(["aggregate", f"files={res}/d2/mcd_c_seed4.json", f"hydra.run.dir={tmp_path / 'agg2'}"],
                        tmp_path)
     assert out.returncode == 0 and "| overall | 3.25 |" in (tmp_path / "agg2" / "aggregate.md").read_text()
+    # merge=: two names of one configuration's seeds in one column, mean ± std over all of them
+    _result_file(res / "d3" / "mcd_a_long_seed2.json", {"test/rmse": 5.0, "test/rmse/s1": 6.0}, "fit seed=2")
+    out = run_cli_here(["aggregate", f"files=[{res}/d*/mcd_a*_seed*.json,{res}/d2/go_b.json]",
+                        "merge={mcd_all: [mcd_a, mcd_a_long]}", f"hydra.run.dir={tmp_path / 'agg3'}"], tmp_path)
+    assert out.returncode == 0, out.stderr[-2000:]
+    md = (tmp_path / "agg3" / "aggregate.md").read_text()
+    assert "mcd_all: 3 result file(s), seeds 0,1,2" in out.stdout
+    assert "| sequence | go_b [seeds -] | mcd_all [seeds 0,1,2] |" in md and "| overall | 7.50 | 3.00 ± 2.00 |" in md
 
 
 def test_committed_result_files_are_readable():

@@ -1,7 +1,8 @@
 # python -m uloc aggregate [model_name=...] [data_name=...] [label_source=...] [tags=...] [ablation=...] [seeds=[0,1,2]]
 # Reads FINISHED fit runs from the MLflow store (latest run per group and seed).
 # python -m uloc aggregate files='results/2026-12-14/mcd_bilstm_2ep_seed*.json' [seeds=[...]]
-# The same table from committed result files (paths or globs, or a list of them) instead of the store.
+# The same table from committed result files (paths or globs, or a list of them) instead of the store;
+# merge='{<column>: [<group>, ...]}' puts groups (file names less _seed<n>) into one column.
 defaults:
   - _self_
 
@@ -17,6 +18,7 @@ tags: null
 ablation: null
 seeds: null
 files: null   # result files instead of the store (a path, a glob, or a list)
+merge: null   # with files=: {<column>: [<group>, ...]}, one configuration's seeds recorded under several names
 
 hydra:
   run:

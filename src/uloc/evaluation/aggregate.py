@@ -267,7 +267,7 @@ def result_group(path: str) -> str:
     return NAME_SEED.sub("", Path(path).stem)
 
 
-def read_result_files(patterns: list[str]) -> list[dict]:
+def read_result_files(patterns: list[str], merge: dict[str, list[str]] | None = None) -> list[dict]:
     """The result files matching ``patterns`` (paths or globs), each as ``{"path", "group", "seed",
     "metrics"}`` (its ``test/`` metrics).
 
@@ -275,7 +275,11 @@ def read_result_files(patterns: list[str]) -> list[dict]:
     and the ``command`` that produced it; the seed is its ``seed`` field, else the command's
     ``seed=<n>``, else the name's ``_seed<n>``, else None (a run without a seed, e.g. GO alone);
     where two of them name a seed they must agree. Files of one group (the name
-    less its ``_seed<n>``) are seeds of one configuration, so a seed may appear once per group."""
+    less its ``_seed<n>``) are seeds of one configuration, so a seed may appear once per group.
+    ``merge`` (``{new: [group, ...]}``) puts groups under one name: the seeds of one configuration
+    recorded under two names (e.g. a run cut short and one run in full that ends at the same
+    checkpoint); each named group must be among the files, and the seed rule holds for the merge."""
+    renamed = _merge_map(merge)
     paths: list[str] = []
     for pattern in patterns:
         found = sorted(glob.glob(pattern)) if glob.has_magic(pattern) else [pattern]
@@ -303,21 +307,39 @@ def read_result_files(patterns: list[str]) -> list[dict]:
         if len(set(named.values())) > 1:
             raise ULocError(f"{path}: the seed differs between " + " and ".join(f"{k} ({v})" for k, v in named.items()))
         seed = next(iter(named.values()), None)
-        group = result_group(path)
+        group = renamed.get(result_group(path), result_group(path))
         if (group, seed) in seen:
             which = "no seed" if seed is None else f"seed {seed}"
             raise ULocError(f"{path}: {which} of {group} is also {seen[group, seed]}; one file per seed")
         seen[group, seed] = path
         out.append({"path": path, "group": group, "seed": seed, "metrics": {k: float(v) for k, v in test.items()}})
+    absent = sorted(set(renamed) - {result_group(r["path"]) for r in out})
+    if absent:
+        raise ULocError(f"aggregate: merge names {absent[0]}, but no result file of that group is among files=")
     return out
 
 
+def _merge_map(merge: dict[str, list[str]] | None) -> dict[str, str]:
+    """``{new: [group, ...]}`` → ``{group: new}``; a group may be merged into one name only."""
+    renamed: dict[str, str] = {}
+    for new, groups in (merge or {}).items():
+        if not isinstance(new, str) or not new or isinstance(groups, str) or not groups \
+                or not all(isinstance(g, str) and g for g in groups):
+            raise ULocError(f"merge={{{new}: {groups}}}: expected a name and a list of result-file groups, "
+                            "e.g. merge='{ronet_mamba_steps: [ronet_mamba_150ep, ronet_mamba_60ep]}'")
+        for g in groups:
+            if g in renamed and renamed[g] != new:
+                raise ULocError(f"merge: group {g} is merged into both {renamed[g]} and {new}")
+            renamed[g] = new
+    return renamed
+
+
 def aggregate_files(patterns: list[str], out_dir: Path, seeds: list[int] | None = None,
-                    title: str = "Result files") -> pd.DataFrame:
+                    title: str = "Result files", merge: dict[str, list[str]] | None = None) -> pd.DataFrame:
     """Mean ± std over the seeds of committed result files, one column per group (file name less
     its seed): the store's ``aggregate`` table (``aggregate.csv``/``.md`` in ``out_dir``) without
     the store."""
-    results = read_result_files(patterns)
+    results = read_result_files(patterns, merge)
     if seeds is not None:
         results = [r for r in results if r["seed"] is None or r["seed"] in seeds]  # a run without a seed stays
         if not results:

@@ -40,6 +40,16 @@ def _files(cfg: DictConfig) -> list[str] | None:
     return files
 
 
+def _merge(cfg: DictConfig) -> dict | None:
+    merge = cfg.get("merge")
+    if merge is None:
+        return None
+    if not OmegaConf.is_dict(merge):
+        raise ULocError(f"merge={merge}: expected a mapping of a new column name to result-file groups, "
+                        "e.g. merge='{ronet_mamba_steps: [ronet_mamba_150ep, ronet_mamba_60ep]}'")
+    return {str(k): (OmegaConf.to_container(v) if OmegaConf.is_list(v) else v) for k, v in merge.items()}
+
+
 def aggregate_task(cfg: DictConfig):
     """Mean ± std over the seeds of the matching runs; a parent run with the seeds as children.
     With ``files=``: over those committed result files instead of the store's runs."""
@@ -48,8 +58,10 @@ def aggregate_task(cfg: DictConfig):
         used = [f"{key}={cfg.get(key)}" for key in FILTER_KEYS.values() if cfg.get(key) is not None]
         if used:
             raise ULocError(f"{used[0]}: a filter of the store's runs; with files= the files are the selection")
-        summary = aggregate_files(files, Path(str(cfg.paths.output_dir)), _seeds(cfg))
+        summary = aggregate_files(files, Path(str(cfg.paths.output_dir)), _seeds(cfg), merge=_merge(cfg))
         return {}, {"summary": summary, "runs": []}
+    if cfg.get("merge") is not None:
+        raise ULocError("merge=: joins groups of result files, so it needs files=")
     summary, runs = aggregate(str(cfg.tracking_uri), str(cfg.experiment_name), _filters(cfg),
                               Path(str(cfg.paths.output_dir)), _seeds(cfg),
                               title=" ".join(f"{k}={v}" for k, v in _filters(cfg).items() if v) or "all runs")
