@@ -286,7 +286,7 @@ def read_result_files(patterns: list[str], merge: dict[str, list[str]] | None = 
         if not found:
             raise ULocError(f"aggregate: files={pattern}: no file matches")
         paths += [p for p in found if p not in paths]
-    out, seen = [], {}
+    out, seen, own_groups = [], {}, set()
     for path in paths:
         data = read_json(path, "result file", "no such result file")
         metrics = data.get("metrics") if isinstance(data, dict) else None
@@ -307,13 +307,15 @@ def read_result_files(patterns: list[str], merge: dict[str, list[str]] | None = 
         if len(set(named.values())) > 1:
             raise ULocError(f"{path}: the seed differs between " + " and ".join(f"{k} ({v})" for k, v in named.items()))
         seed = next(iter(named.values()), None)
-        group = renamed.get(result_group(path), result_group(path))
+        own = result_group(path)
+        own_groups.add(own)
+        group = renamed.get(own, own)
         if (group, seed) in seen:
             which = "no seed" if seed is None else f"seed {seed}"
             raise ULocError(f"{path}: {which} of {group} is also {seen[group, seed]}; one file per seed")
         seen[group, seed] = path
         out.append({"path": path, "group": group, "seed": seed, "metrics": {k: float(v) for k, v in test.items()}})
-    absent = sorted(set(renamed) - {result_group(r["path"]) for r in out})
+    absent = sorted(set(renamed) - own_groups)
     if absent:
         raise ULocError(f"aggregate: merge names {absent[0]}, but no result file of that group is among files=")
     return out
