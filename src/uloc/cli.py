@@ -19,6 +19,8 @@ from omegaconf.errors import OmegaConfBaseException
 from uloc.errors import ULocError
 
 VERBS = {
+    "run": ("uloc.tasks.run", "run",
+            "a recipe (learner, geometry, ...) as one estimator: run recipe=mcd_best seed=0"),
     "fit": ("uloc.tasks.fit", "fit", "train a model, then test its best checkpoint"),
     "test": ("uloc.tasks.test", "test", "score a checkpoint: test ckpt_path=<file.ckpt>"),
     "baseline": ("uloc.tasks.baseline", "baseline",
@@ -44,7 +46,7 @@ VERBS = {
     "breakdown": ("uloc.tasks.breakdown", "breakdown",
                   "where a run's error comes from: RMSE per time segment of predictions=<predictions.csv>"),
 }
-GROUPS = ("data", "model", "trainer", "callbacks", "logger", "experiment", "paths")
+GROUPS = ("recipe", "data", "model", "trainer", "callbacks", "logger", "experiment", "paths")
 
 
 def config_dir():
@@ -72,6 +74,8 @@ def usage() -> str:
     lines += [
         "",
         "examples:",
+        "  python -m uloc run recipe=mcd_best seed=0          # the best MCD recipe: learner + GO",
+        "  python -m uloc run -m recipe=mcd_best seed=0,1,2,3,4",
         "  python -m uloc fit model=bilstm data=mcd",
         "  python -m uloc fit model=gru data=sim trainer.max_epochs=3",
         "  python -m uloc fit -m model=gru,lstm seed=0,1,2",

@@ -51,13 +51,14 @@ def current_sweep_id() -> str | None:
 
 def find_runs(client: mlflow.MlflowClient, experiment: str, filters: dict[str, str | None],
               seeds: list[int] | None = None) -> list:
-    """FINISHED ``fit``, ``baseline`` and ``fuse`` runs matching the tag filters; per group and seed, the
-    latest run."""
+    """FINISHED ``fit``, ``baseline``, ``fuse`` and ``run`` (recipe) runs matching the tag filters,
+    less a recipe's stages (tagged ``uloc.stage``: the recipe's own run stands for them); per group
+    and seed, the latest run."""
     exp = client.get_experiment_by_name(experiment)
     if exp is None:
         return []
     runs = []
-    for task in ("fit", "baseline", "fuse"):  # learned models, classical baselines, their fusion
+    for task in ("fit", "baseline", "fuse", "run"):  # learned models, classical baselines, fusion, recipes
         clauses = [f"tags.task = '{task}'", "attributes.status = 'FINISHED'"]
         for key, value in filters.items():
             if value is not None:
@@ -67,6 +68,8 @@ def find_runs(client: mlflow.MlflowClient, experiment: str, filters: dict[str, s
     runs.sort(key=lambda r: r.info.start_time, reverse=True)
     latest = {}
     for run in runs:
+        if "uloc.stage" in run.data.tags:
+            continue
         key = (*(run.data.tags.get(t, "") for t in GROUP_TAGS), run.data.tags.get("seed", ""))
         if key not in latest and (seeds is None or int(run.data.tags.get("seed", -1)) in seeds):
             latest[key] = run
@@ -375,7 +378,7 @@ class AggregateSeeds(Callback):
         out.mkdir(parents=True, exist_ok=True)
         (out / SWEEP_FILE).write_text(sweep + "\n")
         lcfg = (config.get("logger") or {}).get("mlflow")
-        if lcfg is not None and config.get("task_name") in ("fit", "baseline", "test"):
+        if lcfg is not None and config.get("task_name") in ("fit", "baseline", "test", "run"):
             from uloc.tasks.common import prepare_mlflow_store
 
             try:
@@ -385,7 +388,7 @@ class AggregateSeeds(Callback):
 
     def on_multirun_end(self, config: DictConfig, **kwargs) -> None:
         sweep = os.environ.get(SWEEP_ENV)
-        if config.get("task_name") != "fit" or not sweep:
+        if config.get("task_name") not in ("fit", "run") or not sweep:
             return
         lcfg = (config.get("logger") or {}).get("mlflow")
         if lcfg is None:

@@ -163,6 +163,12 @@ def run_tags(cfg: DictConfig, dm: UWBDataModule, model_name: str) -> dict[str, s
     sweep = current_sweep_id()
     if sweep:
         out["sweep"] = sweep
+    stage = cfg.get("stage")
+    if stage is not None:  # a recipe's stage (uloc.tasks.run): a child of the recipe's run
+        out["uloc.stage"] = str(stage.name)
+        out["recipe"] = str(stage.recipe)
+        if stage.get("parent_run_id"):
+            out["mlflow.parentRunId"] = str(stage.parent_run_id)
     return out
 
 

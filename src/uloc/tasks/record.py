@@ -97,6 +97,11 @@ def run_command(cfg: DictConfig, out: Path) -> tuple[str | None, bool]:
     None for a task called from Python with a composed config (no command line)."""
     from hydra.core.hydra_config import HydraConfig
 
+    stage = cfg.get("stage")
+    if stage is not None and stage.get("command"):  # a recipe's stage (uloc.tasks.run): its own command
+        ckpt = cfg.get("ckpt_path")
+        own = (out / "checkpoints").resolve()
+        return str(stage.command), bool(ckpt) and Path(str(ckpt)).resolve().parent == own
     if not HydraConfig.initialized():
         return None, bool(cfg.get("ckpt_path"))
     verb = str(cfg.get("task_name", "fit"))

@@ -1,0 +1,17 @@
+# @package recipe
+# The paper's BiLSTM baseline on MCD, learner only, under the paper's protocol (150 epochs, Adam,
+# batch 64, lr 1e-3 halved every 20 epochs, S = 20, slamprior labels, both tags).
+#   python -m uloc run recipe=paper_mcd_bilstm seed=0
+name: paper_mcd_bilstm
+experiment_name: uloc-recipe-paper-mcd-bilstm
+stages:
+  learner:
+    task: fit
+    overrides:
+      - experiment=paper_mcd
+      - model=bilstm
+    extra: []
+final: learner
+# printed beside the result (per test sequence, metres)
+reference:
+  paper ULOC: {ntu_day_02: 1.59, ntu_day_10: 2.90, ntu_night_04: 2.02, ntu_night_13: 1.75}

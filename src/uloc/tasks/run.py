@@ -1,0 +1,347 @@
+"""``run``: a recipe, i.e. a chain of stages run as one estimator and scored once.
+
+    python -m uloc run recipe=mcd_best seed=0 [hydra.run.dir=<dir>]
+    python -m uloc run -m recipe=mcd_best seed=0,1,2,3,4
+
+A recipe (``configs/recipe/<name>.yaml``) names its stages in order. Each stage is one of the
+project's tasks (``fit``, ``test``, ``baseline``, ``fuse``, ``smooth``) composed from that task's
+packaged config with the stage's ``overrides`` (then its ``extra``), the run's ``seed`` and the
+recipe's MLflow experiment; ``inputs`` feeds an option of the stage from an earlier stage's
+outputs (``<stage>``: its ``predictions.csv``; ``<stage>.checkpoint``: its best checkpoint). The
+stage runs in ``<run dir>/<stage>/`` as an MLflow child run of the recipe's parent run; the
+``final`` stage's ``metrics.json`` and ``predictions.csv`` are the recipe's, copied to
+``<run dir>/`` and logged on the parent, which ``report`` and ``aggregate`` list under the
+recipe's name (its stages stay out of their tables).
+
+A stage whose folder already holds a finished run is reused, so rerunning the command with the
+same ``hydra.run.dir`` resumes a recipe without re-training; a ``fit`` stage stopped mid-way
+resumes from its ``checkpoints/last.ckpt``; ``reuse='{<stage>: <folder>}'`` takes a finished
+stage from another run folder.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shlex
+import shutil
+import time
+from pathlib import Path
+
+from omegaconf import DictConfig, OmegaConf, open_dict
+
+from uloc.errors import ULocError
+from uloc.tasks import common
+
+log = logging.getLogger("uloc")
+
+#: the tasks a stage may run: (module, function)
+STAGE_TASKS = {
+    "fit": ("uloc.tasks.fit", "fit"),
+    "test": ("uloc.tasks.test", "test"),
+    "baseline": ("uloc.tasks.baseline", "baseline"),
+    "fuse": ("uloc.tasks.fuse", "fuse"),
+    "smooth": ("uloc.tasks.smooth", "smooth"),
+}
+STAGE_KEYS = {"task", "overrides", "extra", "inputs", "ckpt_path"}
+#: what a finished stage folder holds
+FINISHED = ("metrics.json", "predictions.csv")
+
+
+def _strings(value, where: str) -> list[str]:
+    if value is None:
+        return []
+    items = OmegaConf.to_container(value) if OmegaConf.is_list(value) else value
+    if not isinstance(items, list) or not all(isinstance(v, str) for v in items):
+        raise ULocError(f"{where}: expected a list of Hydra overrides (strings), got {items!r}")
+    return items
+
+
+def check_recipe(recipe) -> dict[str, dict]:
+    """The recipe's stages in order as plain dicts, after one-line checks of its shape."""
+    if recipe is None or not OmegaConf.is_dict(recipe):
+        raise ULocError("recipe: choose one, e.g. recipe=mcd_best (python -m uloc --help lists them)")
+    name = recipe.get("name")
+    stages = recipe.get("stages")
+    if not name or not OmegaConf.is_dict(stages) or not stages:
+        raise ULocError(f"recipe {name or '?'}: needs a name and at least one stage under stages")
+    out: dict[str, dict] = {}
+    for stage, spec in stages.items():
+        where = f"recipe.stages.{stage}"
+        if not OmegaConf.is_dict(spec):
+            raise ULocError(f"{where}: expected a mapping with task, overrides, inputs")
+        unknown = sorted(set(spec.keys()) - STAGE_KEYS)
+        if unknown:
+            raise ULocError(f"{where}.{unknown[0]}: unknown stage key (choose from {', '.join(sorted(STAGE_KEYS))})")
+        task = spec.get("task")
+        if task not in STAGE_TASKS:
+            raise ULocError(f"{where}.task={task}: choose from {', '.join(STAGE_TASKS)}")
+        inputs = OmegaConf.to_container(spec.inputs) if OmegaConf.is_dict(spec.get("inputs")) else {}
+        if spec.get("inputs") is not None and not OmegaConf.is_dict(spec.inputs):
+            raise ULocError(f"{where}.inputs: expected a mapping of an option to an earlier stage")
+        for option, ref in inputs.items():
+            source = str(ref).removesuffix(".checkpoint")
+            if source not in out:
+                raise ULocError(f"{where}.inputs.{option}={ref}: not an earlier stage "
+                                f"(earlier: {', '.join(out) or 'none'})")
+        ckpt = spec.get("ckpt_path")
+        if ckpt is not None and task != "fit":
+            raise ULocError(f"{where}.ckpt_path: a learner loaded from a checkpoint replaces a fit stage, "
+                            f"not a {task} stage")
+        out[str(stage)] = {"task": task, "overrides": _strings(spec.get("overrides"), f"{where}.overrides"),
+                           "extra": _strings(spec.get("extra"), f"{where}.extra"), "inputs": inputs,
+                           "ckpt_path": None if ckpt is None else str(ckpt)}
+    final = recipe.get("final") or list(out)[-1]
+    if final not in out:
+        raise ULocError(f"recipe.final={final}: not a stage of recipe {name} ({', '.join(out)})")
+    return out
+
+
+def _finished(folder: Path) -> bool:
+    return all((folder / f).is_file() for f in FINISHED)
+
+
+def _reuse(cfg: DictConfig, stages: dict) -> dict[str, Path]:
+    given = OmegaConf.to_container(cfg.reuse) if OmegaConf.is_config(cfg.get("reuse")) else cfg.get("reuse") or {}
+    if not isinstance(given, dict):
+        raise ULocError(f"reuse={given}: expected a mapping of stage name to a finished run folder")
+    out = {}
+    for stage, folder in given.items():
+        if stage not in stages:
+            raise ULocError(f"reuse.{stage}: not a stage of this recipe ({', '.join(stages)})")
+        path = Path(str(folder))
+        if not _finished(path):
+            raise ULocError(f"reuse.{stage}={path}: not a finished run folder (needs {' and '.join(FINISHED)})")
+        out[stage] = path
+    return out
+
+
+def _best_checkpoint(folder: Path, stage: str) -> Path:
+    best = sorted((folder / "checkpoints").glob("best-*.ckpt"))
+    if len(best) != 1:
+        raise ULocError(f"stage {stage} ({folder}): expected one best-*.ckpt in checkpoints/, found {len(best)}")
+    return best[0]
+
+
+def _compose(task: str, overrides: list[str]) -> DictConfig:
+    """The stage's config: its task's packaged config with ``overrides``, as the CLI composes it."""
+    from hydra import compose, initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    try:
+        if GlobalHydra.instance().is_initialized():  # inside python -m uloc: Hydra's search path
+            return compose(config_name=task, overrides=overrides)
+        with initialize_config_module(config_module="uloc.configs", version_base="1.3"):
+            return compose(config_name=task, overrides=overrides)
+    except (HydraException, OmegaConfBaseException) as exc:
+        raise ULocError(f"bad stage override for {task}: {' '.join(str(exc).split())[:400]}") from None
+
+
+def _logger_choice(cfg: DictConfig) -> str:
+    """The run's logger choice (mlflow | none), passed on to every stage."""
+    from hydra.core.hydra_config import HydraConfig
+
+    if HydraConfig.initialized():
+        return str(HydraConfig.get().runtime.choices.get("logger", "mlflow"))
+    return "mlflow" if (cfg.get("logger") or {}).get("mlflow") is not None else "none"
+
+
+class ParentRun:
+    """The recipe's MLflow parent run (no-op without an MLflow logger): created before the first
+    stage, so each stage's run becomes its child; the final stage's metrics and files logged on it."""
+
+    def __init__(self, cfg: DictConfig, experiment: str, tags: dict[str, str]):
+        self.client = self.run_id = None
+        lcfg = (cfg.get("logger") or {}).get("mlflow")
+        if lcfg is None or not common.is_global_zero():
+            return
+        import mlflow
+
+        self.uri = str(lcfg.tracking_uri)
+        try:
+            common.prepare_mlflow_store(lcfg, experiment)
+            self.client = mlflow.MlflowClient(self.uri)
+            exp = self.client.get_experiment_by_name(experiment)
+            run = self.client.create_run(exp.experiment_id, run_name=f"run-{tags['recipe']}-s{tags['seed']}", tags=tags)
+        except Exception as exc:
+            raise ULocError(f"MLflow store {self.uri}: {type(exc).__name__}: {str(exc).splitlines()[0]}") from None
+        self.run_id = run.info.run_id
+        self.experiment = experiment
+
+    def log(self, metrics: dict, params: dict, tags: dict, files: list[Path]) -> None:
+        if self.client is None:
+            return
+        from mlflow.entities import Metric, Param, RunTag
+
+        now = int(time.time() * 1000)
+        numbers = [Metric(k, float(v), now, 0) for k, v in metrics.items() if isinstance(v, (int, float))]
+        for i in range(0, len(numbers), 500):  # MLflow's batch limit is 1000 metrics
+            self.client.log_batch(self.run_id, metrics=numbers[i:i + 500])
+        items = [Param(k, str(v)[:6000]) for k, v in params.items()]
+        for i in range(0, len(items), 90):
+            self.client.log_batch(self.run_id, params=items[i:i + 90])
+        self.client.log_batch(self.run_id, tags=[RunTag(k, str(v)) for k, v in tags.items()])
+        for path in files:
+            self.client.log_artifact(self.run_id, str(path))
+
+    def end(self, status: str) -> None:
+        if self.client is not None:
+            try:
+                self.client.set_terminated(self.run_id, status)
+            except Exception as exc:  # the store failing must not hide the run's own outcome
+                log.warning("could not end the MLflow parent run: %s", exc)
+
+
+def _stage_overrides(cfg, stage: str, spec: dict, folder: Path, run_dir: Path, outputs: dict[str, Path],
+                     experiment: str) -> tuple[str, list[str]]:
+    """(task, overrides) of one stage: its own, its extra, its inputs, then the run's seed,
+    experiment, logger and the stage's folder."""
+    task = spec["task"]
+    own = [o.replace("{run_dir}", str(run_dir)) for o in spec["overrides"] + spec["extra"]]
+    if spec["ckpt_path"] is not None:  # a trained learner: test its checkpoint instead of fitting
+        task, own = "test", [f"ckpt_path={spec['ckpt_path']}"]
+    for option, ref in spec["inputs"].items():
+        ref = str(ref)
+        source = ref.removesuffix(".checkpoint")
+        path = _best_checkpoint(outputs[source], source) if ref.endswith(".checkpoint") \
+            else outputs[source] / "predictions.csv"
+        own.append(f"{option}={path}")
+    last = folder / "checkpoints" / "last.ckpt"
+    if task == "fit" and last.is_file():
+        own.append(f"ckpt_path={last}")
+        print(f"[uloc] stage {stage}: resuming from {last}", flush=True)
+    own += [f"seed={int(cfg.seed)}", f"experiment_name={experiment}", f"logger={_logger_choice(cfg)}"]
+    return task, own
+
+
+def _stage_command(task: str, overrides: list[str]) -> str:
+    """The command line that runs one stage on its own (less where its outputs go)."""
+    return " ".join(["python -m uloc", task, *(shlex.quote(o) for o in overrides if not o.startswith("ckpt_path=")
+                                               or task == "test")])
+
+
+def run(cfg: DictConfig) -> tuple[dict[str, float], dict]:
+    """Run ``cfg.recipe``'s stages in order; returns (the final stage's metrics, objects)."""
+    common.quiet_known_warnings()
+    stages = check_recipe(cfg.get("recipe"))
+    recipe = cfg.recipe
+    name, final = str(recipe.name), str(recipe.get("final") or list(stages)[-1])
+    experiment = str(cfg.get("experiment_name") or "uloc")
+    reuse = _reuse(cfg, stages)
+    run_dir = common.output_dir(cfg)
+    from uloc.evaluation.aggregate import current_sweep_id
+
+    tags = {"task": "run", "recipe": name, "model": name, "seed": str(cfg.seed)}
+    sweep = current_sweep_id()
+    if sweep:
+        tags["sweep"] = sweep
+    parent = ParentRun(cfg, experiment, tags)
+    outputs: dict[str, Path] = {}
+    summary: dict[str, dict] = {}
+    t0 = time.perf_counter()
+    try:
+        for stage, spec in stages.items():
+            folder = run_dir / stage
+            if stage in reuse or _finished(folder):
+                outputs[stage] = reuse.get(stage, folder)
+                print(f"[uloc] stage {stage}: reusing the finished run in {outputs[stage]}", flush=True)
+                summary[stage] = {"reused": str(outputs[stage])}
+                continue
+            task, overrides = _stage_overrides(cfg, stage, spec, folder, run_dir, outputs, experiment)
+            stage_cfg = _compose(task, [*overrides, f"paths.output_dir={folder}"])
+            with open_dict(stage_cfg):
+                stage_cfg.stage = {"name": stage, "recipe": name, "parent_run_id": parent.run_id,
+                                   "command": _stage_command(task, overrides)}
+            _write_stage_config(folder, stage_cfg, overrides)
+            module, func = STAGE_TASKS[task]
+            import importlib
+
+            print(f"\n[uloc] recipe {name}, stage {stage}: {task} ({folder})", flush=True)
+            started = time.perf_counter()
+            getattr(importlib.import_module(module), func)(stage_cfg)
+            outputs[stage] = folder
+            summary[stage] = {"task": task, "seconds": round(time.perf_counter() - started, 1)}
+        final_dir = outputs[final]
+        metrics = json.loads((final_dir / "metrics.json").read_text())
+        files = []
+        for f in FINISHED:
+            if final_dir != run_dir:
+                shutil.copyfile(final_dir / f, run_dir / f)
+            files.append(run_dir / f)
+        info = _write_run_info(cfg, run_dir, name, stages, summary, outputs, parent)
+        files.append(info)
+        child_tags = _final_tags(final_dir)
+        parent.log(metrics, _params(cfg), {**child_tags, "final_stage": final}, files)
+        parent.end("FINISHED")
+    except BaseException as exc:
+        killed = isinstance(exc, (KeyboardInterrupt, SystemExit))
+        parent.end("KILLED" if killed else "FAILED")
+        raise
+    _print_summary(recipe, name, stages, summary, metrics, time.perf_counter() - t0, parent)
+    return metrics, {"outputs": outputs, "parent_run_id": parent.run_id}
+
+
+def _write_stage_config(folder: Path, stage_cfg: DictConfig, overrides: list[str]) -> None:
+    """The stage's config and overrides in ``<folder>/.hydra/``, where Hydra keeps a run's: what
+    reads a run folder (a later stage naming its prior, ``record``) finds a stage's the same way."""
+    hydra_dir = folder / ".hydra"
+    hydra_dir.mkdir(parents=True, exist_ok=True)
+    (hydra_dir / "config.yaml").write_text(OmegaConf.to_yaml(stage_cfg))
+    (hydra_dir / "overrides.yaml").write_text(OmegaConf.to_yaml(OmegaConf.create(overrides)))
+
+
+def _final_tags(folder: Path) -> dict[str, str]:
+    """The data tags of the final stage's run (data, labels, tags, ablation), from its run.json's
+    MLflow run; {} without one."""
+    try:
+        info = json.loads((folder / "run.json").read_text())
+        ref = info.get("mlflow") or {}
+        if not ref:
+            return {}
+        import mlflow
+
+        run = mlflow.MlflowClient(ref["tracking_uri"]).get_run(ref["run_id"])
+    except Exception as exc:  # tags are for filtering: never lose the run over them
+        log.warning("recipe: no data tags from the final stage: %s", exc)
+        return {}
+    return {k: run.data.tags[k] for k in ("data", "label_source", "tags", "ablation") if k in run.data.tags}
+
+
+def _params(cfg: DictConfig) -> dict[str, str]:
+    return {k: v for k, v in common.flatten(common.plain(cfg)).items() if not k.startswith(common.NOT_PARAMS)}
+
+
+def _write_run_info(cfg, run_dir: Path, name: str, stages: dict, summary: dict, outputs: dict, parent) -> Path:
+    """run.json of the recipe: record's fields (command, code, machine, ...) plus each stage's
+    folder, task, seconds (or the folder it reused) and the resolved recipe."""
+    from uloc.tasks.record import write_run_info
+
+    path = write_run_info(run_dir, cfg)
+    info = json.loads(path.read_text())
+    if parent.run_id:
+        info["mlflow"] = {"run_id": parent.run_id, "experiment": parent.experiment, "tracking_uri": parent.uri}
+    info["recipe"] = {"name": name, "config": common.plain(cfg.recipe),
+                      "stages": {s: {**summary.get(s, {}), "folder": str(outputs.get(s, ""))} for s in stages}}
+    path.write_text(json.dumps(info, indent=1) + "\n")
+    return path
+
+
+def _print_summary(recipe, name: str, stages: dict, summary: dict, metrics: dict, seconds: float, parent) -> None:
+    print(f"\n[uloc] recipe {name}: {len(stages)} stage(s) in {seconds / 60:.1f} min", flush=True)
+    for stage, info in summary.items():
+        what = f"reused {info['reused']}" if "reused" in info else f"{info['task']}, {info['seconds'] / 60:.1f} min"
+        print(f"  {stage}: {what}")
+    reference = OmegaConf.to_container(recipe.reference) if OmegaConf.is_dict(recipe.get("reference")) else {}
+    keys = sorted(k for k in metrics if k.startswith(("test/rmse/", "test/rmse_cm/")))
+    if keys:
+        unit = "cm" if keys[0].startswith("test/rmse_cm/") else "m"
+        cols = list(reference)
+        print(f"\n{'sequence':<16} {'RMSE ' + unit:>9}" + "".join(f" {c:>12}" for c in cols))
+        for key in keys:
+            seq = key.split("/")[-1]
+            ref = "".join(f" {reference[c].get(seq, float('nan')):>12.2f}" for c in cols)
+            print(f"{seq:<16} {metrics[key]:>9.2f}{ref}")
+    if parent.run_id:
+        print(f"[uloc] MLflow parent run {parent.run_id} in {parent.uri} (experiment {parent.experiment})", flush=True)
