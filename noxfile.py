@@ -1,4 +1,5 @@
-"""nox sessions: ``nox -s test`` (pytest) and ``nox -s lint`` (ruff).
+"""nox sessions: ``nox -s test`` (pytest) and ``nox -s lint`` (ruff, and import-linter's layer
+contracts in pyproject.toml).
 
 PyTorch is installed first, pinned, so pip never pulls a multi-GB CUDA build for the range in
 pyproject.toml. Override for a GPU machine, e.g. ``ULOC_TORCH_SPEC="torch==2.13.0 --index-url
@@ -27,5 +28,7 @@ def test(session: nox.Session) -> None:
 
 @nox.session
 def lint(session: nox.Session) -> None:
-    session.install("ruff")
+    session.install("ruff", "import-linter")
+    session.install("--no-deps", "-e", ".")  # lint-imports reads the package's own import graph
     session.run("ruff", "check", "src", "tests", "benchmarks", "noxfile.py")
+    session.run("lint-imports")

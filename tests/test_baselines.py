@@ -16,16 +16,17 @@ import pytest
 from conftest import compose_cfg, run_cli
 
 from uloc.baselines.calibration import calibrate_anchors
+from uloc.baselines.factors import Factor
 from uloc.baselines.geometry import multilaterate
 from uloc.baselines.go import (
     GOConfig,
+    GOProblem,
     GroundMap,
     gate_learned,
     graph_optimize,
     learned_sigma_from_head,
     path_directions,
     smooth_learned,
-    solve_window,
 )
 from uloc.baselines.ranging import fit_place_model, fit_range_model
 from uloc.data.sim import SimConfig, sim_anchors, sim_sequence
@@ -76,8 +77,8 @@ def test_height_and_speed_priors_help_where_few_anchors_are_heard():
     init = np.stack([multilaterate(few[:, k], anchors)[0] for k in range(2)], 1)
     ground = GroundMap(pos)  # the prior map: here the true path itself
     plain = graph_optimize(t, few, anchors, init)
-    height = graph_optimize(t, few, anchors, init, cfg=GOConfig(sigma_height=0.5), ground=ground)
-    both = graph_optimize(t, few, anchors, init, cfg=GOConfig(sigma_height=0.5, sigma_speed=5.0), ground=ground)
+    height = graph_optimize(t, few, anchors, init, cfg=GOConfig.plain(sigma_height=0.5), ground=ground)
+    both = graph_optimize(t, few, anchors, init, cfg=GOConfig.plain(sigma_height=0.5, sigma_speed=5.0), ground=ground)
     stretch = slice(300, 500)
     e_plain, e_height, e_both = (rmse_mid(e[stretch], pos[stretch]) for e in (plain, height, both))
     assert e_height < 0.7 * e_plain, (e_height, e_plain)
@@ -86,10 +87,10 @@ def test_height_and_speed_priors_help_where_few_anchors_are_heard():
     rest = slice(0, 300)
     assert rmse_mid(both[rest], pos[rest]) < rmse_mid(plain[rest], pos[rest]) + 0.05
     with pytest.raises(ValueError, match="ground"):
-        graph_optimize(t, few, anchors, init, cfg=GOConfig(sigma_height=0.5))
+        graph_optimize(t, few, anchors, init, cfg=GOConfig.plain(sigma_height=0.5))
     # a map that covers none of the path has no height to give: the same solution as without
     far = GroundMap(pos + np.array([1e4, 0, 0]), max_distance=10.0)
-    off_map = graph_optimize(t, few, anchors, init, cfg=GOConfig(sigma_height=0.5), ground=far)
+    off_map = graph_optimize(t, few, anchors, init, cfg=GOConfig.plain(sigma_height=0.5), ground=far)
     np.testing.assert_allclose(off_map, plain, atol=0.01)  # solver tolerance; the prior moves it metres
 
 
@@ -132,7 +133,7 @@ def test_road_prior_holds_a_one_anchor_stretch_to_the_mapped_path():
     ranges[120:320, :, 1:] = 0.0
     init = np.stack([multilaterate(ranges[:, k], anchors)[0] for k in range(2)], 1)
     ground = GroundMap(pos, directions=path_directions(pos, t))
-    base = GOConfig(sigma_height=0.5, sigma_speed=0.5)
+    base = GOConfig.plain(sigma_height=0.5, sigma_speed=0.5)
     stretch = slice(120, 320)
     plain = graph_optimize(t, ranges, anchors, init, cfg=base, ground=ground)
     road = graph_optimize(t, ranges, anchors, init, cfg=replace(base, sigma_road=1.0), ground=ground)
@@ -147,7 +148,7 @@ def test_road_prior_holds_a_one_anchor_stretch_to_the_mapped_path():
                                ground=other)
         np.testing.assert_allclose(alone, ref, atol=0.01)
     with pytest.raises(ValueError, match="sigma_road"):
-        graph_optimize(t, ranges, anchors, init, cfg=GOConfig(sigma_road=1.0))
+        graph_optimize(t, ranges, anchors, init, cfg=GOConfig.plain(sigma_road=1.0))
 
 
 def test_time_based_motion_priors_hold_a_drive_through_missing_rows():
@@ -171,7 +172,7 @@ def test_time_based_motion_priors_hold_a_drive_through_missing_rows():
     t, ranges, pos, learned = t[keep], ranges[keep], pos[keep], learned[keep]
     init = np.stack([multilaterate(ranges[:, k], anchors)[0] for k in range(2)], 1)
     stretch = (t >= 6.0) & (t < 16.0)
-    cfg = GOConfig(sigma_range=0.03, sigma_speed=0.5, sigma_learned=0.1, learned_max_anchors=2)
+    cfg = GOConfig.plain(sigma_range=0.03, sigma_speed=0.5, sigma_learned=0.1, learned_max_anchors=2)
     per_step = graph_optimize(t, ranges, anchors, init, cfg=cfg, learned=learned)
     per_second = graph_optimize(t, ranges, anchors, init, cfg=replace(cfg, motion_dt="time"), learned=learned)
     e_step, e_time = rmse_mid(per_step[stretch], pos[stretch]), rmse_mid(per_second[stretch], pos[stretch])
@@ -183,7 +184,7 @@ def test_time_based_motion_priors_hold_a_drive_through_missing_rows():
                        learned=learned[dense])
     np.testing.assert_allclose(a, b, atol=0.01)
     with pytest.raises(ValueError, match="motion_dt"):
-        graph_optimize(t[dense], ranges[dense], anchors, init[dense], cfg=GOConfig(motion_dt="seconds"))
+        graph_optimize(t[dense], ranges[dense], anchors, init[dense], cfg=GOConfig.plain(motion_dt="seconds"))
 
 
 def test_stitch_prior_starts_each_window_where_the_last_one_ended():
@@ -203,7 +204,7 @@ def test_stitch_prior_starts_each_window_where_the_last_one_ended():
     init[90:] = pos[90] + [40, 20, 0]
     learned = np.full(pos.shape, np.nan)
     learned[90:] = pos[90:] + [25, 0, 0]
-    cfg = GOConfig(sigma_range=0.03, window=100, overlap=20, motion_dt="time", sigma_speed=0.5, sigma_learned=0.1,
+    cfg = GOConfig.plain(sigma_range=0.03, window=100, overlap=20, motion_dt="time", sigma_speed=0.5, sigma_learned=0.1,
                    learned_max_anchors=2)
     free = graph_optimize(t, ranges, anchors, init, cfg=cfg, learned=learned)
     tied = graph_optimize(t, ranges, anchors, init, cfg=replace(cfg, sigma_stitch=0.1), learned=learned)
@@ -213,7 +214,7 @@ def test_stitch_prior_starts_each_window_where_the_last_one_ended():
     # the first window has no previous one: the same either way
     np.testing.assert_array_equal(free[:80], tied[:80])
     with pytest.raises(ValueError, match="sigma_stitch"):
-        solve_window(t[:10], ranges[:10], anchors, init[:10], np.ones(5), np.zeros(5), GOConfig(), stitch=init[:2])
+        GOProblem(t[:10], ranges[:10], anchors).window(0, 10, GOConfig.plain(), None, stitch=init[:2])
 
 
 def test_learned_prior_fills_a_few_anchor_stretch_and_yields_to_the_ranges():
@@ -224,7 +225,7 @@ def test_learned_prior_fills_a_few_anchor_stretch_and_yields_to_the_ranges():
     rng = np.random.default_rng(0)
     learned = pos + rng.normal(0.0, 0.5, pos.shape)  # a learner good to 0.5 m per axis
     learned[:20] = np.nan  # no window ends there yet: no factor
-    cfg = GOConfig(sigma_learned=1.0)
+    cfg = GOConfig.plain(sigma_learned=1.0)
     plain = graph_optimize(t, few, anchors, init)
     hybrid = graph_optimize(t, few, anchors, init, cfg=cfg, learned=learned)
     stretch, rest = slice(300, 500), slice(20, 300)
@@ -237,7 +238,7 @@ def test_learned_prior_fills_a_few_anchor_stretch_and_yields_to_the_ranges():
     alone = graph_optimize(t, ranges, anchors, init)
     assert rmse_mid(pulled[rest], pos[rest]) < rmse_mid(alone[rest], pos[rest]) + 0.1
     # the prior only where no tag hears more than two anchors: the stretch as well, the rest untouched
-    few_only = GOConfig(sigma_learned=1.0, learned_max_anchors=2)
+    few_only = GOConfig.plain(sigma_learned=1.0, learned_max_anchors=2)
     hybrid2 = graph_optimize(t, few, anchors, init, cfg=few_only, learned=learned)
     assert rmse_mid(hybrid2[stretch], pos[stretch]) < 0.25 * e_plain
     # (the checks of equal solutions run on 250 steps: a solve's cost grows with its length)
@@ -270,7 +271,7 @@ def jumpy_outage():
     wrong = rng.random(len(pos)) < 0.4
     learned[wrong] += np.array([20.0, 0.0, 0.0])
     learned[:20] = np.nan
-    raw = graph_optimize(t, few, anchors, init, cfg=GOConfig(sigma_learned=1.0), learned=learned)
+    raw = graph_optimize(t, few, anchors, init, cfg=GOConfig.plain(sigma_learned=1.0), learned=learned)
     return t, few, anchors, init, pos, learned, wrong, rmse_mid(raw[OUTAGE], pos[OUTAGE])
 
 
@@ -291,7 +292,7 @@ def test_smoothed_learned_prior_drops_a_jumpy_learners_jumps(jumpy_outage):
     # in an outage (no anchor heard) a learner that is 20 m off at 40 % of its steps drags GO; from its
     # running median much less
     t, few, anchors, init, pos, learned, _, e_raw = jumpy_outage
-    med = graph_optimize(t, few, anchors, init, cfg=GOConfig(sigma_learned=1.0, learned_smooth=10), learned=learned)
+    med = graph_optimize(t, few, anchors, init, cfg=GOConfig.plain(sigma_learned=1.0, learned_smooth=10), learned=learned)
     e_med = rmse_mid(med[OUTAGE], pos[OUTAGE])
     assert e_med < 0.75 * e_raw, (e_med, e_raw)  # 1.53 m -> 1.05 m
 
@@ -304,19 +305,19 @@ def test_learned_prior_without_the_learners_jumps(jumpy_outage):
     jumpy = line.copy()
     jumpy[[15, 30, 31], 0, 1] += 25.0
     jumpy[:5] = np.nan
-    gated = gate_learned(jumpy, GOConfig(learned_jump=5.0, learned_jump_window=3))
+    gated = gate_learned(jumpy, GOConfig.plain(learned_jump=5.0, learned_jump_window=3))
     dropped = ~np.isfinite(gated).all(axis=-1)
     expected = np.zeros((60, 2), bool)
     expected[:5] = True
     expected[[15, 30, 31], 0] = True
     np.testing.assert_array_equal(dropped, expected)
     np.testing.assert_array_equal(gated[~dropped], jumpy[~dropped])
-    np.testing.assert_array_equal(gate_learned(jumpy, GOConfig()), jumpy)  # off
+    np.testing.assert_array_equal(gate_learned(jumpy, GOConfig.plain()), jumpy)  # off
     with pytest.raises(ValueError, match="learned_jump"):
-        gate_learned(jumpy, GOConfig(learned_jump=5.0, learned_jump_window=0))
+        gate_learned(jumpy, GOConfig.plain(learned_jump=5.0, learned_jump_window=0))
     # in an outage a learner 20 m off at 40 % of its steps drags GO; without its jumps much less
     t, few, anchors, init, pos, learned, _, e_raw = jumpy_outage
-    cfg = GOConfig(sigma_learned=1.0, learned_jump=5.0, learned_jump_window=20)  # (± 1 s: this drive turns)
+    cfg = GOConfig.plain(sigma_learned=1.0, learned_jump=5.0, learned_jump_window=20)  # (± 1 s: this drive turns)
     jump = graph_optimize(t, few, anchors, init, cfg=cfg, learned=learned)
     e_jump = rmse_mid(jump[OUTAGE], pos[OUTAGE])
     assert e_jump < 0.7 * e_raw, (e_jump, e_raw)  # 1.53 m -> 0.94 m
@@ -326,19 +327,19 @@ def test_learned_prior_without_the_learners_jumps(jumpy_outage):
 def test_learned_prior_weakened_where_the_head_is_unsure(jumpy_outage):
     # the sigma per step and tag: sigma_learned x max(1, head / ref), the head the root of the
     # summed variances; no estimate (NaN): sigma_learned
-    cfg = GOConfig(sigma_learned=0.1, learned_sigma_ref=2.0)
+    cfg = GOConfig.plain(sigma_learned=0.1, learned_sigma_ref=2.0)
     std = np.array([[[0.5, 0.5, 0.1], [3.0, 4.0, 0.0]], [[np.nan] * 3, [12.0, 0.0, 16.0]]])
     np.testing.assert_allclose(learned_sigma_from_head(std, cfg), [[0.1, 0.25], [0.1, 1.0]])
-    steep = GOConfig(sigma_learned=0.1, learned_sigma_ref=2.0, learned_sigma_power=3.0)
+    steep = GOConfig.plain(sigma_learned=0.1, learned_sigma_ref=2.0, learned_sigma_power=3.0)
     np.testing.assert_allclose(learned_sigma_from_head(std, steep), [[0.1, 0.1 * 2.5**3], [0.1, 100.0]])
     with pytest.raises(ValueError, match="learned_sigma_ref"):
-        learned_sigma_from_head(std, GOConfig(sigma_learned=0.1))
+        learned_sigma_from_head(std, GOConfig.plain(sigma_learned=0.1))
     # in an outage a learner 20 m off at 40 % of its steps drags GO; if its head says so there
     # (sigma 20 m against 0.5 m) the prior at those steps is weak and GO keeps to the good ones
     t, few, anchors, init, pos, learned, wrong, e_raw = jumpy_outage
     std = np.full(pos.shape, 0.5 / np.sqrt(3))
     std[wrong] = 20.0 / np.sqrt(3)
-    cfg = GOConfig(sigma_learned=1.0, learned_sigma_ref=0.5)  # (without learned_sigma: the raw prior)
+    cfg = GOConfig.plain(sigma_learned=1.0, learned_sigma_ref=0.5)  # (without learned_sigma: the raw prior)
     head = graph_optimize(t, few, anchors, init, cfg=cfg, learned=learned,
                           learned_sigma=learned_sigma_from_head(std, cfg))
     e_head = rmse_mid(head[OUTAGE], pos[OUTAGE])
@@ -364,8 +365,8 @@ def test_ground_map_is_the_nearest_training_height_on_the_map_only():
 def test_robust_loss_beats_least_squares_with_nlos():
     _, anchors, t, pos, ranges = simulate(nlos=0.25, seed=1)
     init = np.stack([multilaterate(ranges[:, k], anchors)[0] for k in range(2)], 1)
-    robust = rmse_mid(graph_optimize(t, ranges, anchors, init, cfg=GOConfig(loss="huber")), pos)
-    plain = rmse_mid(graph_optimize(t, ranges, anchors, init, cfg=GOConfig(loss="linear")), pos)
+    robust = rmse_mid(graph_optimize(t, ranges, anchors, init, cfg=GOConfig.plain(loss="huber")), pos)
+    plain = rmse_mid(graph_optimize(t, ranges, anchors, init, cfg=GOConfig.plain(loss="linear")), pos)
     assert robust < 0.7 * plain, (robust, plain)
 
 
@@ -380,12 +381,12 @@ def test_outlier_gate_removes_a_persistent_multipath_range():
     bad[stretch, :, worst] = np.where(bad[stretch, :, worst] > 0, bad[stretch, :, worst] + 30.0, 0.0)
     init = np.stack([multilaterate(bad[:, k], anchors)[0] for k in range(2)], 1)
     huber = graph_optimize(t, bad, anchors, init)
-    gated = graph_optimize(t, bad, anchors, init, cfg=GOConfig(outlier_gate=10.0))
+    gated = graph_optimize(t, bad, anchors, init, cfg=GOConfig.plain(outlier_gate=10.0))
     e_huber, e_gated = rmse_mid(huber[stretch], pos[stretch]), rmse_mid(gated[stretch], pos[stretch])
     assert e_gated < 0.5 * e_huber and e_gated < 0.5, (e_gated, e_huber)
     clean_init = np.stack([multilaterate(ranges[:, k], anchors)[0] for k in range(2)], 1)
     plain = graph_optimize(t, ranges, anchors, clean_init)
-    np.testing.assert_allclose(graph_optimize(t, ranges, anchors, clean_init, cfg=GOConfig(outlier_gate=10.0)),
+    np.testing.assert_allclose(graph_optimize(t, ranges, anchors, clean_init, cfg=GOConfig.plain(outlier_gate=10.0)),
                                plain, atol=0.05)
 
 
@@ -411,11 +412,11 @@ def test_map_start_picks_the_solution_on_the_prior_map():
     alternative[:200, 0] = truth[200, 0]  # e.g. multilateration without anchor 2, held from its first fix
     ground = GroundMap(truth[:, 0])
     kw = dict(outlier_gate=10.0, window=300, overlap=50)
-    plain = graph_optimize(t, ranges, anchors, start, cfg=GOConfig(**kw), ground=ground, alternatives=[alternative])
-    mapped = graph_optimize(t, ranges, anchors, start, cfg=GOConfig(map_start=20.0, **kw), ground=ground,
+    plain = graph_optimize(t, ranges, anchors, start, cfg=GOConfig.plain(**kw), ground=ground, alternatives=[alternative])
+    mapped = graph_optimize(t, ranges, anchors, start, cfg=GOConfig.plain(map_start=20.0, **kw), ground=ground,
                             alternatives=[alternative])
     far = GroundMap(truth[:, 0] + np.array([0.0, -60, 0]))  # a "map" through the mirror point
-    kept = graph_optimize(t, ranges, anchors, truth, cfg=GOConfig(map_start=20.0, **kw), ground=far,
+    kept = graph_optimize(t, ranges, anchors, truth, cfg=GOConfig.plain(map_start=20.0, **kw), ground=far,
                           alternatives=[start])
     err = lambda X: float(np.median(np.linalg.norm(X[:200, 0, :2] - truth[:200, 0, :2], axis=1)))  # noqa: E731
     assert err(plain) > 50, err(plain)
@@ -423,11 +424,11 @@ def test_map_start_picks_the_solution_on_the_prior_map():
     assert err(kept) < 1.0, err(kept)
     # on the map already: nothing changes; without a gate or a map: refused
     np.testing.assert_allclose(
-        graph_optimize(t, ranges, anchors, truth, cfg=GOConfig(map_start=20.0, **kw), ground=ground,
+        graph_optimize(t, ranges, anchors, truth, cfg=GOConfig.plain(map_start=20.0, **kw), ground=ground,
                        alternatives=[start]),
-        graph_optimize(t, ranges, anchors, truth, cfg=GOConfig(**kw), ground=ground))
+        graph_optimize(t, ranges, anchors, truth, cfg=GOConfig.plain(**kw), ground=ground))
     with pytest.raises(ValueError, match="map_start"):
-        graph_optimize(t, ranges, anchors, start, cfg=GOConfig(map_start=20.0), ground=ground)
+        graph_optimize(t, ranges, anchors, start, cfg=GOConfig.plain(map_start=20.0), ground=ground)
 
 
 def _sim_with_power(cfg, anchors, rows, rng):
@@ -591,7 +592,7 @@ def test_baseline_solves_the_sequences_in_parallel_with_the_same_estimates(tmp_p
     one, out1 = baseline(compose_cfg(tmp_path / "one", [*data, "n_jobs=1"], "baseline"))
     two, out2 = baseline(compose_cfg(tmp_path / "two", [*data, "n_jobs=2"], "baseline"))
     assert "for 600 steps (2 processes)" in capsys.readouterr().out
-    np.testing.assert_array_equal(out1["predictions"]["pred"], out2["predictions"]["pred"])
+    np.testing.assert_array_equal(out1["estimates"].pred, out2["estimates"].pred)
     assert one["test/rmse"] == two["test/rmse"]
 
 
@@ -886,3 +887,52 @@ def test_breakdown_traces_the_error_to_its_segment(tmp_path):
         breakdown(compose_cfg(tmp_path, [f"predictions={bad}"], "breakdown"))
     with pytest.raises(ULocError, match="missing.csv: file not found"):
         breakdown(compose_cfg(tmp_path, [f"predictions={tmp_path / 'missing.csv'}"], "breakdown"))
+
+
+class ConstantPosition(Factor):
+    """A toy prior defined here, outside GO's code: each tag's position tied to one fixed point
+    (``sigma`` m), at every step."""
+
+    def __init__(self, cfg, window, point=(0.0, 0.0, 0.0), sigma=1.0):
+        super().__init__(cfg, window)
+        self.point, self.sigma = np.asarray(point, float), float(sigma)
+
+    def residuals(self, P):
+        return ((P - self.point) / self.sigma).ravel()
+
+    def sparsity(self):
+        n = self.w.T * self.w.n_tags * 3
+        return np.arange(n), np.arange(n)
+
+
+def test_a_new_prior_is_one_unit_plus_its_config():
+    """A factor class written here and named in go.priors (or passed as priors=) acts in GO
+    without any change to GO's solver: a strong constant-position prior pulls every estimate
+    onto its point, a weak one changes little."""
+    _, anchors, t, pos, ranges = simulate(rows=300, seed=2)
+    init = np.stack([multilaterate(ranges[:, k], anchors)[0] for k in range(2)], 1)
+    base = graph_optimize(t, ranges, anchors, init, cfg=GOConfig.plain())
+    point = pos.mean(axis=(0, 1)) + np.array([30.0, 0.0, 0.0])
+    strong = {"const": {"_target_": f"{__name__}.ConstantPosition", "point": point.tolist(), "sigma": 0.001}}
+    pulled = graph_optimize(t, ranges, anchors, init, cfg=GOConfig.plain(priors=strong))
+    assert np.abs(pulled - point).max() < 0.5 and rmse_mid(base, pos) < 1.0
+    weak = graph_optimize(t, ranges, anchors, init, cfg=GOConfig.plain(),
+                          priors=[(ConstantPosition, {"point": point, "sigma": 1e4})])
+    assert np.abs(weak - base).max() < 0.05
+    with pytest.raises(ValueError, match="go.priors.bad._target_=numpy.ndarray: not a uloc.baselines.factors"):
+        graph_optimize(t, ranges, anchors, init, cfg=GOConfig.plain(priors={"bad": {"_target_": "numpy.ndarray"}}))
+
+
+def test_go_defaults_have_one_source():
+    """GOConfig's defaults are the packaged config's go node, option for option."""
+    import dataclasses
+    from importlib import resources
+
+    import yaml
+
+    node = yaml.safe_load((resources.files("uloc") / "configs" / "baseline.yaml").read_text())["go"]
+    fields = {f.name: f for f in dataclasses.fields(GOConfig)}
+    assert set(node) == set(fields)
+    cfg = GOConfig()
+    assert {k: getattr(cfg, k) for k in node} == node
+    assert GOConfig.plain().sigma_height is None and GOConfig.plain().sigma_range == node["sigma_range"]

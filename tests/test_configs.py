@@ -12,13 +12,14 @@ from conftest import compose_cfg
 from uloc.cli import GROUPS, group_options
 from uloc.data.base import UWBDataModule
 from uloc.models.module import UWBLocalizer
-from uloc.tasks import common
+from uloc.tasks import builders
+from uloc.utils import positive
 
 # known gaps: options that cannot instantiate on this machine (strict: they must fail here)
 XFAIL = {("trainer", "gpu"): "no GPU on this machine"} if not torch.cuda.is_available() else {}
 CASES = [
     pytest.param(g, o, id=f"{g}={o}", marks=[pytest.mark.xfail(strict=True, reason=XFAIL[(g, o)])] if (g, o) in XFAIL else [])
-    for g in GROUPS for o in group_options(g)
+    for g in GROUPS if g != "recipe" for o in group_options(g)  # recipes: tests/test_run.py composes each
 ]
 
 
@@ -33,11 +34,11 @@ def test_option_instantiates(tmp_path, group, option):
     dm = hydra.utils.instantiate(cfg.data, _convert_="all")
     assert isinstance(dm, UWBDataModule)
     dm.n_anchors = 10 if dm.unit == "m" else 8  # what setup() would find in the files
-    model = common.build_module(cfg.model, _FakeDims(dm))
+    model = builders.build_module(cfg.model, _FakeDims(dm))
     assert isinstance(model, UWBLocalizer)
-    callbacks = common.build_callbacks(cfg, "val/rmse")
-    loggers = common.build_loggers(cfg, {"model": "x"})
-    trainer = common.build_trainer(cfg, callbacks, loggers)
+    callbacks = builders.build_callbacks(cfg, "val/rmse")
+    loggers = builders.build_loggers(cfg, {"model": "x"})
+    trainer = builders.build_trainer(cfg, callbacks, loggers)
     assert isinstance(trainer, L.Trainer)
 
 
@@ -60,15 +61,15 @@ def test_test_config_composes(tmp_path):
 
 
 def test_positive_takes_finite_numbers_above_zero_only():
-    """common.positive, the check behind baseline's, smooth's and breakdown's positive options:
+    """positive, the check behind baseline's, smooth's and breakdown's positive options:
     ints and floats > 0 (numpy's too) pass as floats; zero, negatives, inf, NaN, bools and strings get the one-line
     ``<key>=<value>: <what>`` error; null passes only where the option may be null."""
     from uloc.errors import ULocError
 
-    assert common.positive(2, "gap", "seconds > 0") == 2.0
-    assert common.positive(0.5, "gap", "seconds > 0") == 0.5
-    assert common.positive(np.int64(3), "seconds", "seconds > 0") == 3.0  # breakdown.segment_table's numpy input
-    assert common.positive(None, "go.sigma_road", "metres > 0, or null", optional=True) is None
+    assert positive(2, "gap", "seconds > 0") == 2.0
+    assert positive(0.5, "gap", "seconds > 0") == 0.5
+    assert positive(np.int64(3), "seconds", "seconds > 0") == 3.0  # breakdown.segment_table's numpy input
+    assert positive(None, "go.sigma_road", "metres > 0, or null", optional=True) is None
     for bad in (0, -1.0, float("inf"), float("nan"), True, np.bool_(True), np.float64(0.0), "1.0", None):
         with pytest.raises(ULocError, match=rf"^go\.sigma_road={bad}: metres > 0$"):
-            common.positive(bad, "go.sigma_road", "metres > 0")
+            positive(bad, "go.sigma_road", "metres > 0")

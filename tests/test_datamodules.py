@@ -7,6 +7,8 @@ from uloc.data.mcd import MCDDataModule
 from uloc.data.readers import read_mcd_csv
 from uloc.data.sim import write_sim_dataset
 from uloc.errors import ULocError
+from uloc.evaluation.estimates import Estimates
+from uloc.evaluation.scoring import score
 
 
 @pytest.fixture
@@ -67,8 +69,8 @@ def test_holdout_region_drops_training_rows_inside_it(root):
     test = dm.splits["test"]
     tmid = dm.midpoints(test.y)
     core = np.hypot(*(tmid[:, :2] - center).T) < radius - dm.coverage_radius
-    scores = dm.extra_scores({"seq": test.row_seq, "end": np.arange(len(test.y)), "pred": test.y,
-                              "target": test.y}, 1.0)
+    every_row = Estimates.of_split("labels", dm, test.y, ends=np.arange(len(test.y)))
+    scores = score(every_row, dm)
     assert core.any() and scores["test/frac_uncovered"] >= core.mean()
     for bad in ({"center": [0.0], "radius": 5.0}, {"center": [0.0, 0.0], "radius": 0.0}, {"radius": 5.0}):
         with pytest.raises(ULocError, match="data.holdout_region"):

@@ -134,17 +134,16 @@ def test_configs_work_from_any_directory(tmp_path):
     assert not Path(tmp_path, "configs").exists()
 
 
-def test_rmse_results_with_one_test_sequence():
-    """torchmetrics returns 0-d tensors for one group: the per-sequence keys still appear."""
-    import torch
+def test_score_with_one_test_sequence():
+    """One test sequence of one window: the overall and per-sequence keys both appear."""
+    import numpy as np
 
-    from uloc.metrics import GroupedRMSE
-    from uloc.models.module import rmse_results
+    from uloc.evaluation.estimates import Estimates, Layout
+    from uloc.evaluation.scoring import score
 
-    metric = GroupedRMSE(1)
-    metric.update(torch.tensor([[3.0, 4.0, 0.0]]), torch.zeros(1, 3), torch.zeros(1, dtype=torch.long))
-    results, counts = rmse_results(metric.compute(), ["only"], "m")
-    assert results == {"test/rmse": 5.0, "test/rmse/only": 5.0} and counts == {"only": 1}
+    est = Estimates(name="x", layout=Layout((0,), 3, "m"), names=("only",), seq=np.zeros(1, int), end=np.zeros(1, int),
+                    t=np.zeros(1), pred=np.array([[3.0, 4.0, 0.0]]), target=np.zeros((1, 3)))
+    assert score(est) == {"test/rmse": 5.0, "test/rmse/only": 5.0} and est.counts == {"only": 1}
 
 
 def test_scoring_rmse_matches_grouped_rmse():

@@ -7,7 +7,7 @@ import csv
 import pytest
 from conftest import compose_cfg
 
-from uloc.tasks import common
+from uloc.tasks import builders
 
 pytestmark = pytest.mark.realdata
 
@@ -39,7 +39,7 @@ def independent_count(path, lo_frac=0.0, hi_frac=1.0, seq_len=20):
 
 def test_mcd_window_counts_per_split(tmp_path, real_root):
     cfg = compose_cfg(tmp_path, ["data=mcd", f"data.root={real_root}"])
-    dm = common.build_datamodule(cfg.data)
+    dm = builders.build_datamodule(cfg.data)
     dm.setup("fit")
     folder = real_root / "mcd" / "slamprior"
     assert dm.splits["train"].names == TRAIN and dm.splits["test"].names == TEST
@@ -54,7 +54,7 @@ def test_mcd_window_counts_per_split(tmp_path, real_root):
 
 def test_ronet_split(tmp_path, real_root):
     cfg = compose_cfg(tmp_path, ["data=ronet", f"data.root={real_root}"])
-    dm = common.build_datamodule(cfg.data)
+    dm = builders.build_datamodule(cfg.data)
     dm.setup("fit")
     assert dm.splits["test"].names == ["02-38", "fast-02-27"]
     assert dm.splits["val"].names == ["02-32"]

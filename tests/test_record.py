@@ -100,7 +100,7 @@ def test_metric_history_one_value_per_step():
     later value, so the per-epoch lists that run.json and the result file hold stay one per epoch."""
     from types import SimpleNamespace
 
-    from uloc.tasks.common import metric_history
+    from uloc.tasks.tracking import metric_history
 
     def metric(step, value, timestamp):
         return SimpleNamespace(step=step, value=value, timestamp=timestamp)

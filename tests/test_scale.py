@@ -12,7 +12,7 @@ from conftest import TINY_SIM, compose_cfg, run_cli
 
 from uloc.data.base import EpochShuffleSampler, ShardSampler
 from uloc.errors import ULocError
-from uloc.tasks import common
+from uloc.tasks import builders, resources
 
 
 def _uloc(tmp_path, *args, timeout=600):
@@ -45,13 +45,13 @@ def test_eval_shards_score_each_window_exactly_once(n, world):
 
 def test_thread_budget(monkeypatch):
     monkeypatch.setenv("ULOC_NUM_THREADS", "3")
-    assert common.thread_budget() == (3, "ULOC_NUM_THREADS")
+    assert resources.thread_budget() == (3, "ULOC_NUM_THREADS")
     monkeypatch.setenv("ULOC_NUM_THREADS", "many")
     with pytest.raises(ULocError, match="ULOC_NUM_THREADS"):
-        common.thread_budget()
+        resources.thread_budget()
     monkeypatch.delenv("ULOC_NUM_THREADS")
     monkeypatch.setenv("SLURM_CPUS_PER_TASK", "6")
-    assert common.thread_budget() == (6, "SLURM_CPUS_PER_TASK")
+    assert resources.thread_budget() == (6, "SLURM_CPUS_PER_TASK")
 
 
 def _blas_threads() -> set[int]:
@@ -76,7 +76,7 @@ def test_thread_budget_caps_blas_as_well_as_torch(monkeypatch):
     try:
         with threadpoolctl.threadpool_limits(2):  # restored on exit
             assert _blas_threads() == {2}
-            common.set_threads()
+            resources.set_threads()
             assert _blas_threads() == {1} and torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(before)
@@ -184,7 +184,7 @@ def _log_one_run(uri: str) -> str:
     cfg = OmegaConf.create({"logger": {"mlflow": {
         "_target_": "lightning.pytorch.loggers.MLFlowLogger", "experiment_name": "together",
         "tracking_uri": uri, "artifact_location": None}}})
-    logger = common.build_loggers(cfg, {"model": "x"})[0]
+    logger = builders.build_loggers(cfg, {"model": "x"})[0]
     logger.log_metrics({"m": 1.0})
     logger.finalize("success")
     return logger.run_id

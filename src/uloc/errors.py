@@ -15,6 +15,10 @@ class ULocError(Exception):
     """A user-facing error: its message is one line naming the file/option and the problem."""
 
 
+class OptionError(ULocError, ValueError):
+    """An option outside its range, found by a library's own checks (so also a ValueError)."""
+
+
 class DataFormatError(ULocError, ValueError):
     """A data file that cannot be read as the expected layout."""
 

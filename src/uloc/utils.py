@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import importlib
+import math
+import numbers
 import os
 import types
 import typing
 
+import numpy as np
 from torch import nn
 
 from uloc.errors import ULocError
@@ -85,3 +88,14 @@ def check_option_types(target, options: dict, prefix: str) -> None:
         if not ok:
             names = "|".join(t.__name__ if t is not type(None) else "null" for t in allowed)
             raise ULocError(f"{prefix}.{key}={value!r}: expected {names}, got {type(value).__name__}")
+
+
+def positive(value, key: str, what: str, optional: bool = False) -> float | None:
+    """``value`` as a finite real number > 0 (Python's or numpy's ints and floats, not a bool),
+    or a one-line ``<key>=<value>: <what>`` error; None passes through when ``optional``."""
+    if value is None and optional:
+        return None
+    real = isinstance(value, numbers.Real) and not isinstance(value, bool | np.bool_)
+    if not (real and math.isfinite(value) and value > 0):
+        raise ULocError(f"{key}={value}: {what}")
+    return float(value)

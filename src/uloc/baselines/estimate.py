@@ -16,55 +16,68 @@ import signal
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
 
 import numpy as np
 import threadpoolctl
 from tqdm import tqdm
 
 from uloc.baselines.geometry import interpolate_gaps, multilaterate
-from uloc.baselines.go import GOConfig, graph_optimize
+from uloc.baselines.go import GOConfig, GOProblem, solve
 
 log = logging.getLogger("uloc")
 
 
-def start(seq_t, ranges, anchors, scale, offset, go_cfg: GOConfig | None) -> np.ndarray:
-    """GO's start (T, tags, 3): per-step multilateration, its gaps filled by ``go.init_gaps``
-    (go_cfg None: held, the multilateration baseline)."""
-    solved = [multilaterate(ranges[:, k], anchors, scale, offset) for k in range(ranges.shape[1])]
+@dataclass(frozen=True)
+class Job:
+    """One sequence to estimate: ``method`` (go | multilateration) on ``problem`` with ``cfg``
+    (GO's; None for multilateration); ``name`` labels its progress."""
+
+    method: str
+    problem: GOProblem
+    cfg: GOConfig | None
+    name: str = ""
+
+
+def start(problem: GOProblem, go_cfg: GOConfig | None, ranges: np.ndarray | None = None) -> np.ndarray:
+    """GO's start (T, tags, 3): per-step multilateration of ``ranges`` (default the problem's),
+    its gaps filled by ``go.init_gaps`` (go_cfg None: held, the multilateration baseline)."""
+    ranges = problem.ranges if ranges is None else ranges
+    solved = [multilaterate(ranges[:, k], problem.anchors, problem.scale, problem.offset)
+              for k in range(ranges.shape[1])]
     if go_cfg is not None and go_cfg.init_gaps == "interpolate":
-        return np.stack([interpolate_gaps(seq_t, p, ok) for p, ok in solved], axis=1)
+        return np.stack([interpolate_gaps(problem.t, p, ok) for p, ok in solved], axis=1)
     return np.stack([p for p, _ in solved], axis=1)
 
 
-def estimate(method, seq_t, ranges, anchors, scale, offset, go_cfg, desc, ground=None, learned=None,
-             rel_sigma=None, learned_sigma=None, bar: bool = True) -> np.ndarray:
+def estimate(job: Job, bar: bool = True) -> np.ndarray:
     """Tag positions (T, tags, 3) in the anchors' frame; ``bar``: a progress bar over GO's windows."""
-    init = start(seq_t, ranges, anchors, scale, offset, go_cfg if method == "go" else None)
-    if method == "multilateration":
+    problem, cfg = job.problem, job.cfg
+    init = start(problem, cfg if job.method == "go" else None)
+    if job.method == "multilateration":
         return init
     alternatives = None
-    if go_cfg.map_start is not None:  # the starts without each anchor heard (GOConfig.map_start)
+    if cfg.map_start is not None:  # the starts without each anchor heard (GOConfig.map_start)
         alternatives = []
-        for a in np.flatnonzero((ranges > 0).any(axis=(0, 1))):
-            without = ranges.copy()
+        for a in np.flatnonzero((problem.ranges > 0).any(axis=(0, 1))):
+            without = problem.ranges.copy()
             without[..., a] = 0.0
-            alternatives.append(start(seq_t, without, anchors, scale, offset, go_cfg))
-    progress_bar = tqdm(total=None, desc=desc, unit="window", leave=False, disable=not bar)
+            alternatives.append(start(problem, cfg, without))
+    progress_bar = tqdm(total=None, desc=job.name, unit="window", leave=False, disable=not bar)
 
     def progress(i, n):
         progress_bar.total = n
         progress_bar.update(1)
 
     try:
-        return graph_optimize(seq_t, ranges, anchors, init, scale, offset, go_cfg, progress, ground, alternatives,
-                              learned, rel_sigma, learned_sigma)
+        return solve(problem, init, cfg, progress, alternatives)
     finally:
         progress_bar.close()
 
 
-def _timed(args: tuple, kwargs: dict) -> tuple[np.ndarray, float]:
+def _timed(job: Job) -> tuple[np.ndarray, float]:
     t0 = time.perf_counter()
-    return estimate(*args, **kwargs), time.perf_counter() - t0
+    return estimate(job, bar=False), time.perf_counter() - t0
 
 
 def _worker_init(parent: int | None = None) -> None:
@@ -93,7 +106,7 @@ def _stop(pool: ProcessPoolExecutor) -> None:
         proc.terminate()
 
 
-def _in_process(jobs: dict[str, tuple[tuple, dict]]) -> dict[str, np.ndarray]:
+def _in_process(jobs: dict[str, Job]) -> dict[str, np.ndarray]:
     """The jobs solved one after another in this process, its BLAS on one thread as in the
     workers (restored after). GO's BLAS calls are on one window's vectors, too small to share out,
     and OpenBLAS's threads wait for each other actively: measured on a 2-core EPYC, one ntu_day_10
@@ -101,11 +114,11 @@ def _in_process(jobs: dict[str, tuple[tuple, dict]]) -> dict[str, np.ndarray]:
     and 12-13 s against 10-12 s on an idle machine (a run with n_jobs=1 beside a fit took 62 min
     where two worker processes take 8-11)."""
     with threadpoolctl.threadpool_limits(1):
-        return {name: estimate(*args, **kwargs) for name, (args, kwargs) in jobs.items()}
+        return {name: estimate(job) for name, job in jobs.items()}
 
 
-def estimate_all(jobs: dict[str, tuple[tuple, dict]], n_jobs: int) -> dict[str, np.ndarray]:
-    """``estimate(*args, **kwargs)`` for each named job (a sequence), in ``n_jobs`` spawned worker
+def estimate_all(jobs: dict[str, Job], n_jobs: int) -> dict[str, np.ndarray]:
+    """:func:`estimate` of each named job (a sequence), in ``n_jobs`` spawned worker
     processes (1, or a single job: in this process, with a bar over each sequence's windows; more:
     a bar over the sequences, and one line per sequence as it finishes)."""
     n_jobs = max(1, min(int(n_jobs), len(jobs)))
@@ -117,8 +130,7 @@ def estimate_all(jobs: dict[str, tuple[tuple, dict]], n_jobs: int) -> dict[str, 
         with ProcessPoolExecutor(n_jobs, mp_context=multiprocessing.get_context("spawn"),
                                  initializer=_worker_init, initargs=(os.getpid(),)) as pool:
             try:
-                futures = {pool.submit(_timed, args, {**kwargs, "bar": False}): name
-                           for name, (args, kwargs) in jobs.items()}
+                futures = {pool.submit(_timed, job): name for name, job in jobs.items()}
                 with tqdm(total=len(futures), desc=f"sequences ({n_jobs} processes)", unit="seq",
                           leave=False) as bar:
                     for future in as_completed(futures):

@@ -17,7 +17,7 @@ n_jobs: null
 calibration:
   fit_scale: true     # false: scale fixed to 1 (fewer degenerate fits when an anchor is seen from one side)
   f_scale: 0.5        # Huber threshold, m
-# uloc.baselines.go.GOConfig
+# GO's options: uloc.baselines.go.GOConfig, whose defaults are these (read from this file)
 go:
   sigma_range: 0.3    # m
   sigma_acc: 2.0      # m/s^2 (constant-velocity prior)
@@ -67,6 +67,8 @@ go:
                       # factor between two rows dt apart weighs sqrt(dt / the median step)); the same where no
                       # bin is missing. time took the hybrid on the spatial hold-out from 1.593 to 1.180 m
                       # (docs/experiments.md, Idea 10); the default stays step, as GO's recorded tables were run with it
+  priors: {}          # further priors, each a factor unit: {<name>: {_target_: <module.Class>, <option>: <value>}}
+                      # (uloc.baselines.factors)
   sigma_stitch: null  # m: each window after the first starts where the previous one's solution is (its first
                       # two steps tied to it; null: off, each window re-solves its overlap freely); with
                       # motion_dt=time, 0.1 took the hybrid on the spatial hold-out from 1.180 to 1.093 m and

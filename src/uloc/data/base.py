@@ -390,18 +390,6 @@ class UWBDataModule(L.LightningDataModule):
         y = self.splits["train"].y
         return self.midpoints(y) if len(y) else None
 
-    def extra_scores(self, predictions: dict[str, np.ndarray], scale: float) -> dict[str, float]:
-        """Scores beyond the paper's metric for the test predictions (see ``uloc.evaluation``)."""
-        from uloc.evaluation.scoring import coverage_scores
-
-        if not predictions or self.coverage_radius is None:
-            return {}
-        train = self.train_positions()
-        if train is None:
-            return {}
-        return coverage_scores(self.splits["test"].names, predictions["seq"], self.midpoints(predictions["pred"]),
-                               self.midpoints(predictions["target"]), train, self.coverage_radius, scale)
-
     def dataset(self, role: str) -> WindowDataset:
         split = self.splits[role]
         if len(split.x) == 0:

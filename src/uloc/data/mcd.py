@@ -115,19 +115,3 @@ class MCDDataModule(UWBDataModule):
                 seq = read_mcd_csv(path, name=name)
                 out[name] = (seq.t, seq.pos[:, list(self.tag_index), :])
         return out
-
-    def extra_scores(self, predictions, scale):
-        """Coverage split, plus the RMSE against the survey-grade truth in frame G (predictions of a
-        model trained on slamprior labels are mapped from L into G with T_G_L first)."""
-        from uloc.evaluation.scoring import frame_g_scores
-
-        out = super().extra_scores(predictions, scale)
-        site = self.site() if predictions else None
-        if site is None:
-            return out
-        split = self.splits["test"]
-        to_g = self.label_to_g(site)
-        pred = predictions["pred"].reshape(len(predictions["pred"]), self.num_tags, 3)
-        out.update(frame_g_scores(split.names, predictions["seq"], split.t[predictions["end"]], pred,
-                                  self.truth(split.names), to_g, scale))
-        return out

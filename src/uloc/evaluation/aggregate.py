@@ -379,7 +379,7 @@ class AggregateSeeds(Callback):
         (out / SWEEP_FILE).write_text(sweep + "\n")
         lcfg = (config.get("logger") or {}).get("mlflow")
         if lcfg is not None and config.get("task_name") in ("fit", "baseline", "test", "run"):
-            from uloc.tasks.common import prepare_mlflow_store
+            from uloc.mlflow_store import prepare_mlflow_store
 
             try:
                 prepare_mlflow_store(lcfg, str(config.experiment_name))

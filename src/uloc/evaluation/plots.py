@@ -84,3 +84,42 @@ def curves(out_dir: Path, history: dict[str, list[tuple[int, float]]]) -> Path |
     fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return path
+
+
+def estimate_plots(out: Path, est, dm, history: dict[str, list[tuple[int, float]]]) -> list[Path]:
+    """A run's figures from its estimates (:class:`uloc.evaluation.estimates.Estimates`):
+    trajectories coloured by the error on the site map (where ``dm`` has a site file), the error
+    CDF, a reliability plot where there are variances, and the learning curves (``history``, as
+    ``uloc.tasks.tracking.metric_history`` reads them). A plotting problem is logged, never
+    fatal: figures are a convenience, never worth a run's results."""
+    from uloc.evaluation.scoring import UNIT_SCALE
+
+    if not len(est.seq):
+        return []
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        layout = est.layout
+        label_mid, pred_mid = layout.midpoints(est.target), layout.midpoints(est.pred)
+        err = np.linalg.norm(pred_mid - label_mid, axis=1) * UNIT_SCALE[layout.unit]
+        site = dm.site() if hasattr(dm, "site") else None
+        to_g = dm.label_to_g(site) if site is not None else None
+        paths = trajectory_plots(out, est.names, est.seq, label_mid, err, site, to_g, layout.unit)
+        paths.append(error_cdf(out, est.names, est.seq, err, layout.unit, est.name))
+        if est.var is not None:
+            from uloc.evaluation.uncertainty import (
+                midpoint_variance,
+                reliability_curve,
+                reliability_plot,
+            )
+
+            var = midpoint_variance(est.var, layout.num_tags, layout.pos_dim)
+            curve = reliability_curve(pred_mid - label_mid, var)
+            paths.append(reliability_plot(out / "reliability.png", {"Gaussian head": curve},
+                                          f"{est.name} on {dm.name}: calibration"))
+        curve = curves(out, history)
+        if curve is not None:
+            paths.append(curve)
+        return paths
+    except Exception as exc:
+        log.warning("plots skipped: %s: %s", type(exc).__name__, exc)
+        return []

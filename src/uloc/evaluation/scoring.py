@@ -1,9 +1,67 @@
-"""Scores beyond the paper's: against the survey-grade truth (frame G) and split by coverage."""
+"""The one scoring path of every estimator (:func:`score`): the paper's metric per sequence, and
+the scores beyond it: against the survey-grade truth (frame G), split by coverage of the training
+map, and the calibration of predicted variances."""
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 from scipy.spatial import cKDTree
+
+from uloc.evaluation.estimates import Estimates
+
+log = logging.getLogger("uloc")
+UNIT_SCALE = {"m": 1.0, "cm": 100.0}
+
+
+def metric_key(stage: str, unit: str, sequence: str | None = None) -> str:
+    """``test/rmse`` (metres) or ``test/rmse_cm`` (centimetres), optionally ``/<sequence>``."""
+    key = f"{stage}/rmse" if unit == "m" else f"{stage}/rmse_{unit}"
+    return key if sequence is None else f"{key}/{sequence}"
+
+
+def score(est: Estimates, dm=None) -> dict[str, float]:
+    """Every test score of ``est``: the RMSE of the tags' midpoint over the windows' last steps
+    (the paper's metric, overall and per sequence, in the layout's unit); with variances the
+    Gaussian NLL, calibration and sharpness (:mod:`uloc.evaluation.uncertainty`); with the data
+    module ``dm`` the coverage split (its training positions) and, where it has a site file and
+    ground truth, the RMSE in frame G."""
+    layout = est.layout
+    scale = UNIT_SCALE[layout.unit]
+    err = layout.midpoints(est.pred) - layout.midpoints(est.target)
+    out = {metric_key("test", layout.unit): rmse(err) * scale}
+    for i, name in enumerate(est.names):
+        rows = est.seq == i
+        if rows.any():
+            out[metric_key("test", layout.unit, name)] = rmse(err[rows]) * scale
+    if est.var is not None:
+        from uloc.evaluation.uncertainty import gaussian_scores, midpoint_variance
+
+        var = midpoint_variance(est.var, layout.num_tags, layout.pos_dim)
+        out.update({f"test/{k}": v for k, v in gaussian_scores(err, var, scale).items()})
+    if dm is not None and len(est.seq):
+        out.update(_coverage(est, dm, scale))
+        out.update(_frame_g(est, dm, scale))
+    return out
+
+
+def _coverage(est: Estimates, dm, scale: float) -> dict[str, float]:
+    radius = getattr(dm, "coverage_radius", None)
+    train = dm.train_positions() if radius is not None else None
+    if train is None:
+        return {}
+    layout = est.layout
+    return coverage_scores(list(est.names), est.seq, layout.midpoints(est.pred), layout.midpoints(est.target),
+                           train, radius, scale)
+
+
+def _frame_g(est: Estimates, dm, scale: float) -> dict[str, float]:
+    site = dm.site() if hasattr(dm, "site") else None
+    if site is None or est.layout.pos_dim != 3:
+        return {}
+    pred = est.pred.reshape(len(est.pred), est.layout.num_tags, 3)
+    return frame_g_scores(list(est.names), est.seq, est.t, pred, dm.truth(list(est.names)), dm.label_to_g(site), scale)
 
 
 def rmse(err: np.ndarray) -> float:

@@ -6,44 +6,28 @@ import logging
 import warnings
 
 import lightning as L
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from uloc.evaluation.scoring import UNIT_SCALE, metric_key
 from uloc.metrics import GroupedRMSE, position_of_interest
 from uloc.models.augment import RangeAugment
 from uloc.utils import build_network
 
 log = logging.getLogger(__name__)
 
-UNIT_SCALE = {"m": 1.0, "cm": 100.0}
+__all__ = ["UNIT_SCALE", "HEADS", "UWBLocalizer", "count_parameters", "metric_key"]
 #: ``point``: the paper's regression; ``gaussian``: a mean and a per-axis variance per tag
 HEADS = ("point", "gaussian")
 
 
-def metric_key(stage: str, unit: str, sequence: str | None = None) -> str:
-    """``test/rmse`` (metres) or ``test/rmse_cm`` (centimetres), optionally ``/<sequence>``."""
-    key = f"{stage}/rmse" if unit == "m" else f"{stage}/rmse_{unit}"
-    return key if sequence is None else f"{key}/{sequence}"
-
-
-def rmse_results(out: dict, names: list[str], unit: str) -> tuple[dict[str, float], dict[str, int]]:
-    """``GroupedRMSE.compute()`` (metres) -> ({metric key: value in ``unit``}, {sequence: windows}),
-    overall and per sequence with windows: the keys that ``fit``, ``test`` and ``baseline`` write."""
-    scale = UNIT_SCALE[unit]
-    results = {metric_key("test", unit): float(out["overall"]) * scale}
-    # torchmetrics squeezes one-element results to 0-d: one test sequence must still zip
-    per_group, counts = (torch.atleast_1d(torch.as_tensor(out[k])) for k in ("per_group", "count"))
-    for name, value, count in zip(names, per_group, counts, strict=True):
-        if count > 0:
-            results[metric_key("test", unit, name)] = float(value) * scale
-    return results, {name: int(c) for name, c in zip(names, counts, strict=True)}
-
-
 class UWBLocalizer(L.LightningModule):
     """Trains ``net`` (B, S, input_dim) -> (B, S, output_dim) on scaled targets with MSE over all
-    S steps; reports RMSE in ``unit`` on the last step of each window, of the tags' midpoint.
+    S steps; reports the validation RMSE in ``unit`` on the last step of each window, of the tags'
+    midpoint. ``test_step`` returns each window's last-step estimate and label (metres; the
+    variance with a Gaussian head), which :class:`uloc.callbacks.WindowCollector` gathers for the
+    task to score as any estimator's (:func:`uloc.evaluation.scoring.score`).
 
     ``head="gaussian"`` doubles the network's outputs: a mean and a variance (softplus) per
     output, trained with the Gaussian negative log-likelihood after ``warmup_epochs`` epochs of
@@ -51,8 +35,7 @@ class UWBLocalizer(L.LightningModule):
     Each validation then sets ``var_scale``, the factor that puts the median of the validation
     windows' normalised squared errors z² (tag midpoint) at the χ²(d) median (variance scaling,
     fitted on held-out data, never on test; the median, because a mean is ruled by the few worst
-    windows); test and predict use the scaled variances. The test also reports NLL,
-    calibration and sharpness (:mod:`uloc.evaluation.uncertainty`).
+    windows); test and predict use the scaled variances.
 
     All constructor arguments are plain data (the network is a ``_target_`` config), so a
     checkpoint holds only tensors and plain containers and loads with ``weights_only=True``.
@@ -98,11 +81,6 @@ class UWBLocalizer(L.LightningModule):
             self.register_buffer("var_scale", torch.ones(()))
         self._val_z2: list[torch.Tensor] = []
         self.val_rmse = GroupedRMSE(1)
-        self.test_rmse: GroupedRMSE | None = None
-        self.test_names: list[str] = []
-        self.test_results: dict[str, float] = {}
-        self._test_rows: list[dict[str, torch.Tensor]] = []
-        self.test_predictions: dict[str, np.ndarray] = {}
         # torch.compile'd net, kept out of the module tree (no duplicate state_dict keys)
         self._compiled: dict[str, object] = {}
 
@@ -222,51 +200,14 @@ class UWBLocalizer(L.LightningModule):
         self.log(metric_key("val", self.hparams.unit), value.float(), prog_bar=True, sync_dist=self._distributed)
         self.val_rmse.reset()
 
-    def on_test_start(self):
-        dm = getattr(self.trainer, "datamodule", None)
-        self.test_names = list(dm.test_names) if dm is not None else ["test"]
-        self.test_rmse = GroupedRMSE(len(self.test_names)).to(self.device)
-        self._test_rows = []
-
     def test_step(self, batch, batch_idx):
-        pred, target, p, q, var = self._last_step_positions(batch)
-        self.test_rmse.update(p, q, batch["seq"])
-        row = {"seq": batch["seq"].cpu(), "end": batch["end"].cpu(), "pred": pred.detach().cpu(), "target": target.cpu()}
+        """Per window of the batch: its sequence, last row, estimate and label at the last step
+        (metres), and the calibrated variance with a Gaussian head."""
+        pred, target, _, _, var = self._last_step_positions(batch)
+        row = {"seq": batch["seq"], "end": batch["end"], "pred": pred, "target": target}
         if var is not None:
-            row["var"] = var.detach().cpu()
-        self._test_rows.append(row)
-
-    def on_test_epoch_end(self):
-        results, self.test_counts = rmse_results(self.test_rmse.compute(), self.test_names, self.hparams.unit)
-        for key, value in results.items():
-            self.log(key, value, sync_dist=self._distributed)
-        self.test_results = results
-        rows = self._test_rows
-        if self._distributed:  # every rank scored a disjoint shard: gather all windows, in order
-            shards = [None] * torch.distributed.get_world_size()
-            torch.distributed.all_gather_object(shards, rows)
-            rows = [r for shard in shards for r in shard]
-            if rows:
-                end = torch.cat([r["end"] for r in rows])
-                order = torch.argsort(end)
-                rows = [{k: torch.cat([r[k] for r in rows])[order] for k in rows[0]}]
-        self.test_predictions = {k: torch.cat([r[k] for r in rows]).numpy() for k in rows[0]} if rows else {}
-        self._test_rows = []
-        if "var" in self.test_predictions:
-            scores = self.uncertainty_scores(self.test_predictions)
-            for key, value in scores.items():
-                self.log(key, value, sync_dist=self._distributed)
-            self.test_results.update(scores)
-
-    def uncertainty_scores(self, pred: dict[str, np.ndarray]) -> dict[str, float]:
-        """``test/nll``, ``test/cover_*`` (observed and nominal), ``test/sharpness`` of the
-        tags' midpoint, from test predictions with variances."""
-        from uloc.evaluation.uncertainty import gaussian_scores, midpoint_variance
-
-        h = self.hparams
-        err = (pred["pred"] - pred["target"]).reshape(len(pred["pred"]), h.num_tags, h.pos_dim).mean(axis=1)
-        var = midpoint_variance(pred["var"], h.num_tags, h.pos_dim)
-        return {f"test/{k}": v for k, v in gaussian_scores(err, var, UNIT_SCALE[h.unit]).items()}
+            row["var"] = var
+        return row
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         # the run's config as plain data, so `test` can rebuild the data module

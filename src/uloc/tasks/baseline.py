@@ -23,13 +23,22 @@ import time
 from dataclasses import fields, replace
 
 import numpy as np
+from omegaconf import OmegaConf
 
 from uloc.baselines.calibration import calibrate_anchors
-from uloc.baselines.estimate import estimate_all
-from uloc.baselines.go import GOConfig, GroundMap, learned_sigma_from_head, path_directions
+from uloc.baselines.estimate import Job, estimate_all
+from uloc.baselines.go import (
+    GOConfig,
+    GOProblem,
+    GroundMap,
+    learned_sigma_from_head,
+    path_directions,
+)
 from uloc.baselines.ranging import PlaceModel, RangeModel, fit_place_model, fit_range_model
 from uloc.errors import ULocError
-from uloc.tasks import common
+from uloc.evaluation.estimates import Estimates
+from uloc.tasks import builders, reporting, resources, tracking
+from uloc.utils import positive
 
 log = logging.getLogger("uloc")
 METHODS = ("go", "multilateration")
@@ -42,7 +51,7 @@ def _n_jobs(value) -> int:
     job's thread budget (ULOC_NUM_THREADS, its share under the joblib launcher, SLURM's CPUs),
     else every core."""
     if value is None:
-        budget, _ = common.thread_budget()
+        budget, _ = resources.thread_budget()
         return budget or os.cpu_count() or 1
     if isinstance(value, bool) or not isinstance(value, int) or value < 1:
         raise ULocError(f"n_jobs={value}: the number of processes for the test sequences, an integer >= 1, "
@@ -99,7 +108,7 @@ def _check_place(cfg, method: str, ranging) -> None:
     if cell is None:
         return
     least = r.place_min_count  # baseline.yaml's default, read as _fit_place reads it
-    common.positive(cell, "ranging.place_cell", "a cell size in metres > 0, or null")
+    positive(cell, "ranging.place_cell", "a cell size in metres > 0, or null")
     if isinstance(least, bool) or not isinstance(least, int) or least < 1:
         raise ULocError(f"ranging.place_min_count={least}: a number of training ranges >= 1")
     if ranging != "power" or method != "go":
@@ -107,9 +116,20 @@ def _check_place(cfg, method: str, ranging) -> None:
                         "method=go ranging.model=power")
 
 
+def go_config(node) -> GOConfig:
+    """``go``'s options as a checked :class:`GOConfig` (one-line errors for an unknown option or
+    a value out of range)."""
+    options = OmegaConf.to_container(node, resolve=True) if OmegaConf.is_config(node) else dict(node)
+    known = {f.name for f in fields(GOConfig)}
+    unknown = sorted(set(options) - known)
+    if unknown:
+        raise ULocError(f"go.{unknown[0]}: unknown GO option (see uloc.baselines.go.GOConfig)")
+    return GOConfig(**options).check()
+
+
 def baseline(cfg):
-    common.quiet_known_warnings()
-    common.set_threads()  # torch and BLAS outside the solves (which run BLAS on one thread: estimate_all)
+    resources.quiet_known_warnings()
+    resources.set_threads()  # torch and BLAS outside the solves (which run BLAS on one thread: estimate_all)
     method, which = str(cfg.method), str(cfg.anchors)
     ranging = cfg.ranging.model
     if method not in METHODS:
@@ -118,16 +138,7 @@ def baseline(cfg):
         raise ULocError(f"anchors={which}: choose from {', '.join(ANCHORS)}")
     if ranging not in RANGING:
         raise ULocError(f"ranging.model={ranging}: choose from null, power")
-    go_cfg = GOConfig(**{f.name: cfg.go[f.name] for f in fields(GOConfig) if f.name in cfg.go})
-    if method == "go" and go_cfg.init_gaps not in ("hold", "interpolate"):
-        raise ULocError(f"go.init_gaps={go_cfg.init_gaps}: choose hold or interpolate")
-    if method == "go" and go_cfg.motion_dt not in ("step", "time"):
-        raise ULocError(f"go.motion_dt={go_cfg.motion_dt}: choose step or time")
-    if go_cfg.learned_smooth is not None and (not isinstance(go_cfg.learned_smooth, int) or go_cfg.learned_smooth < 0):
-        raise ULocError(f"go.learned_smooth={go_cfg.learned_smooth}: a number of steps >= 0, or null")
-    if method == "go" and go_cfg.map_start is not None and go_cfg.outlier_gate is None:
-        raise ULocError("go.map_start needs go.outlier_gate (its gated cost compares the starts): set a gate "
-                        "or go.map_start=null")
+    go_cfg = go_config(cfg.go)
     _check_place(cfg, method, ranging)
     n_jobs = _n_jobs(cfg.get("n_jobs"))
     learned_path = cfg.get("learned")
@@ -138,23 +149,11 @@ def baseline(cfg):
     if method != "go" and learned_path is not None:
         raise ULocError(f"learned= is a prior of method=go, not of method={method}")
     ref = go_cfg.learned_sigma_ref
-    common.positive(ref, "go.learned_sigma_ref", "a head sigma in metres > 0, or null", optional=True)
-    common.positive(go_cfg.learned_sigma_power, "go.learned_sigma_power", "a number > 0")
     if ref is not None and learned_path is None:
         raise ULocError("go.learned_sigma_ref weighs the learned prior: it needs learned=<predictions.csv>")
-    common.positive(go_cfg.learned_jump, "go.learned_jump", "a distance in metres > 0, or null", optional=True)
-    window = go_cfg.learned_jump_window
-    if isinstance(window, bool) or not isinstance(window, int) or window < 1:
-        raise ULocError(f"go.learned_jump_window={window}: a number of steps >= 1")
-    road = common.positive(go_cfg.sigma_road, "go.sigma_road", "a distance in metres > 0, or null", optional=True)
-    common.positive(go_cfg.road_near, "go.road_near", "a distance in metres > 0")
-    common.positive(go_cfg.sigma_stitch, "go.sigma_stitch", "a distance in metres > 0, or null", optional=True)
-    for name in ("learned_max_anchors", "road_max_anchors"):
-        most = getattr(go_cfg, name)
-        if most is not None and (isinstance(most, bool) or not isinstance(most, int) or most < 0):
-            raise ULocError(f"go.{name}={most}: a number of anchors >= 0, or null")
-    learned_frame = None if learned_path is None else common.read_predictions(str(learned_path), "learned")
-    dm = common.build_datamodule(cfg.data)
+    road = go_cfg.sigma_road
+    learned_frame = None if learned_path is None else Estimates.read_frame(learned_path, "learned")
+    dm = builders.build_datamodule(cfg.data)
     if not hasattr(dm, "site"):
         raise ULocError(f"data={dm.name}: the baselines need a site file with anchors (MCD-layout data)")
     dm.set_scaler({"x_min": np.zeros(1), "x_span": np.ones(1), "y_min": np.zeros(1), "y_span": np.ones(1)})
@@ -216,19 +215,19 @@ def baseline(cfg):
     ends = split.starts + dm.seq_len - 1
     learned_rows = sigma_rows = None
     if learned_frame is not None:  # the learner's estimate at each window's last row (NaN elsewhere)
-        common.check_test_windows(learned_frame, dm, "learned", learned_path)
         if dm.pos_dim != 3:
             raise ULocError(f"learned={learned_path}: the GO prior needs 3-D positions (data pos_dim {dm.pos_dim})")
+        learned_est = Estimates.from_frame(learned_frame, dm, f"learned={learned_path}")
         learned_rows = np.full((len(split.t), dm.num_tags, 3), np.nan)
-        learned_rows[ends] = common.read_positions(learned_frame, dm, "pred").reshape(len(ends), dm.num_tags, 3)
+        learned_rows[ends] = learned_est.pred.reshape(len(ends), dm.num_tags, 3)
         if which == "surveyed":  # into the anchors' frame
             learned_rows = dm.label_to_g(site)(learned_rows)
         if ref is not None:  # the head's sigma is the same in every rigid frame
-            if not any(c.startswith("std_") for c in learned_frame.columns):
+            if learned_est.var is None:
                 raise ULocError(f"learned={learned_path}: go.learned_sigma_ref needs the learner's std columns "
                                 "(a model.head=gaussian run)")
             std = np.full((len(split.t), dm.num_tags, 3), np.nan)
-            std[ends] = common.read_positions(learned_frame, dm, "std").reshape(len(ends), dm.num_tags, 3)
+            std[ends] = np.sqrt(learned_est.var).reshape(len(ends), dm.num_tags, 3)
             sigma_rows = learned_sigma_from_head(std, go_cfg)
     pred = np.zeros((len(split.t), dm.num_tags * 3))
     jobs = {}
@@ -238,20 +237,21 @@ def baseline(cfg):
         ranges, rel_sigma = seq.ranges[:, list(dm.tag_index)], None
         if model is not None:  # sigmas relative to ranging.sigma_typical
             ranges, rel_sigma = model.apply(ranges, _power(seq, dm, "test data"))
-        learned = None if learned_rows is None else learned_rows[rows[name]]
-        learned_sigma = None if sigma_rows is None else sigma_rows[rows[name]]
-        jobs[name] = ((method, seq.t, ranges, anchors, scale, offset, go_cfg, name),
-                      {"ground": ground, "learned": learned, "rel_sigma": rel_sigma, "learned_sigma": learned_sigma})
+        problem = GOProblem(seq.t, ranges, anchors, scale, offset, rel_sigma,
+                            None if learned_rows is None else learned_rows[rows[name]],
+                            None if sigma_rows is None else sigma_rows[rows[name]], ground)
+        jobs[name] = Job(method, problem, go_cfg if method == "go" else None, name)
     procs = min(n_jobs, len(jobs)) if method == "go" else 1  # multilateration: seconds, not worth a process
     t0 = time.perf_counter()
     estimates = estimate_all(jobs, procs)
     if place is not None:  # the second solve, with each range's place sigma where its cell has one
         found = total = 0
-        for name, (args, kwargs) in jobs.items():
-            rel = place.relative_sigma(estimates[name], args[2])
+        for name, job in jobs.items():
+            ranges = job.problem.ranges
+            rel = place.relative_sigma(estimates[name], ranges)
             got = np.isfinite(rel)
-            kwargs["rel_sigma"] = np.where(got, rel, kwargs["rel_sigma"])
-            found, total = found + int(got.sum()), total + int((args[2] > 0).sum())
+            jobs[name] = replace(job, problem=replace(job.problem, rel_sigma=np.where(got, rel, job.problem.rel_sigma)))
+            found, total = found + int(got.sum()), total + int((ranges > 0).sum())
         share = found / max(total, 1)
         print(f"[uloc] place sigmas for {found:,} of {total:,} test ranges ({100 * share:.0f} %); solving again",
               flush=True)
@@ -263,17 +263,17 @@ def baseline(cfg):
     print(f"[uloc] {method} ({which} anchors): {elapsed:.1f} s for {len(split.t):,} steps"
           + (f" ({procs} processes)" if procs > 1 else ""), flush=True)
 
-    predictions = {"seq": split.seq_ids, "end": ends, "pred": pred[ends], "target": split.y[ends]}
     name = method if ranging is None else f"{method}_{ranging}"  # e.g. go_power
     if place is not None:
         name += "_place"
     if learned_frame is not None:  # a hybrid: tagged apart from plain GO, e.g. go+mamba
-        name = f"{name}+{common.run_name(str(learned_path), cfg.get('learned_name'), 'model.name')}"
-    tags = common.run_tags(cfg, dm, name)
+        name = f"{name}+{reporting.run_name(str(learned_path), cfg.get('learned_name'), 'model.name')}"
+    tags = tracking.run_tags(cfg, dm, name)
     tags["anchors"] = which
     tags["ranging"] = str(ranging)
     if place is not None:
         tags["place_cell"] = f"{place.cell:g}"
     extra["baseline/seconds"] = elapsed
-    metrics = common.finish_estimates(cfg, dm, predictions, name, tags, extra)
-    return metrics, {"datamodule": dm, "predictions": predictions}
+    est = Estimates.of_split(name, dm, pred[ends], ends)
+    metrics = reporting.finish_run(cfg, est, dm, tags, extra)
+    return metrics, {"datamodule": dm, "estimates": est}

@@ -19,7 +19,8 @@ import numpy as np
 import pandas as pd
 
 from uloc.errors import ULocError
-from uloc.tasks import common
+from uloc.evaluation.estimates import Estimates
+from uloc.utils import positive
 
 _COLUMN = re.compile(r"^pred_pt(\d+)([xyz])$")
 
@@ -40,7 +41,7 @@ def midpoint_errors(frame: pd.DataFrame, path: str = "predictions") -> np.ndarra
 def segment_table(frame: pd.DataFrame, seconds: float, path: str = "predictions") -> pd.DataFrame:
     """One row per (sequence, segment): start_s, end_s (from the sequence's first row), rows,
     rmse, max, share (of the sequence's squared error); then one row per sequence (segment 'all')."""
-    seconds = common.positive(seconds, "seconds", "must be a finite number > 0")
+    seconds = positive(seconds, "seconds", "must be a finite number > 0")
     err = midpoint_errors(frame, path)
     if not np.isfinite(err).all():
         raise ULocError(f"{path}: {int((~np.isfinite(err)).sum())} rows with non-finite positions")
@@ -64,7 +65,7 @@ def segment_table(frame: pd.DataFrame, seconds: float, path: str = "predictions"
 
 def breakdown(cfg):
     path = str(cfg.predictions)
-    frame = common.read_predictions(path, "predictions")
+    frame = Estimates.read_frame(path, "predictions")
     if cfg.sequence is not None:
         name = str(cfg.sequence)
         if name not in set(frame["sequence"]):

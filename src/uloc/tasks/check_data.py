@@ -15,7 +15,7 @@ from uloc.data.readers import read_mcd_csv
 from uloc.errors import ULocError
 from uloc.evaluation import quality
 from uloc.evaluation.scoring import distance_to_training
-from uloc.tasks import common
+from uloc.tasks import builders
 
 log = logging.getLogger("uloc")
 
@@ -72,7 +72,7 @@ def _figures(out: Path, res, train_mid_g, test_mid_g, dist, site) -> list[Path]:
 
 
 def check_data(cfg):
-    dm = common.build_datamodule(cfg.data)
+    dm = builders.build_datamodule(cfg.data)
     if hasattr(dm, "prepare_data"):
         dm.prepare_data()
     seqs = {role: dm.load_sequences(role) for role in ("train", "val", "test")}

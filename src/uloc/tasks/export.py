@@ -25,7 +25,7 @@ from torch import nn
 
 from uloc.errors import ULocError
 from uloc.models.mamba.scan import SCANS
-from uloc.tasks import common
+from uloc.tasks import reporting, resources
 from uloc.tasks.test import data_config, load_module
 
 log = logging.getLogger("uloc")
@@ -107,13 +107,13 @@ def export_module(module, seq_len: int, path: Path, fmt: str = "export", atol: f
 
 
 def export(cfg: DictConfig) -> tuple[dict[str, float], dict]:
-    common.quiet_known_warnings()
+    resources.quiet_known_warnings()
     fmt = str(cfg.format)
     if fmt not in FORMATS:
         raise ULocError(f"format={fmt}: choose from {', '.join(FORMATS)}")
     ckpt, model = load_module(cfg.ckpt_path)
     seq_len = int(cfg.seq_len or data_config(cfg, ckpt).get("seq_len", 20))
-    out = Path(str(cfg.out)) if cfg.get("out") else common.output_dir(cfg) / FORMATS[fmt]
+    out = Path(str(cfg.out)) if cfg.get("out") else reporting.output_dir(cfg) / FORMATS[fmt]
     diff = export_module(model, seq_len, out, fmt)
     outputs = "positions and std" if model.hparams.head == "gaussian" else "positions"
     print(f"[uloc] exported {cfg.ckpt_path} -> {out} ({fmt}; input (B, {seq_len}, "

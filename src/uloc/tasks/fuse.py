@@ -26,8 +26,9 @@ import numpy as np
 import pandas as pd
 
 from uloc.errors import ULocError
+from uloc.evaluation.estimates import Estimates, Layout, positions
 from uloc.evaluation.scoring import distance_to_training
-from uloc.tasks import common
+from uloc.tasks import builders, reporting, resources, tracking
 
 
 def well_posed(dm, heard_anchors: int) -> np.ndarray:
@@ -47,25 +48,26 @@ def fuse_predictions(learned: pd.DataFrame, geometry: pd.DataFrame, dm, train_mi
     ``posed``: :func:`well_posed` per window."""
     if len(learned) != len(geometry) or not (learned[["sequence", "t"]].values == geometry[["sequence", "t"]].values).all():
         raise ULocError("learned and geometry predictions cover different test windows (same data config?)")
-    lp, gp = common.read_positions(learned, dm, "pred"), common.read_positions(geometry, dm, "pred")
+    layout = Layout.of(dm)
+    lp, gp = positions(learned, layout, "pred", "learned"), positions(geometry, layout, "pred", "geometry")
     off_map = distance_to_training(train_mid, dm.midpoints(gp)) > radius
     use_geo = off_map if posed is None else off_map & (posed >= min_heard_frac)
     if sigma_max is not None and any(c.startswith("std_pt") for c in learned.columns):
-        std = common.read_positions(learned, dm, "std")
+        std = positions(learned, layout, "std", "learned")
         var_mid = (std.reshape(len(std), dm.num_tags, dm.pos_dim) ** 2).sum(1) / dm.num_tags**2
         use_geo = use_geo | (np.sqrt(var_mid.mean(1)) > sigma_max)
     return np.where(use_geo[:, None], gp, lp), use_geo
 
 
 def fuse(cfg):
-    common.quiet_known_warnings()
-    learned = common.read_predictions(str(cfg.learned), "learned")
-    geometry = common.read_predictions(str(cfg.geometry), "geometry")
-    dm = common.build_datamodule(cfg.data)
+    resources.quiet_known_warnings()
+    learned = Estimates.read_frame(cfg.learned, "learned")
+    geometry = Estimates.read_frame(cfg.geometry, "geometry")
+    dm = builders.build_datamodule(cfg.data)
     dm.set_scaler({"x_min": np.zeros(1), "x_span": np.ones(1), "y_min": np.zeros(1), "y_span": np.ones(1)})
     dm.setup("test")
     split = dm.splits["test"]
-    ends = common.check_test_windows(learned, dm, "learned", cfg.learned)
+    base = Estimates.from_frame(learned, dm, f"learned={cfg.learned}")
     train_mid = dm.train_positions()
     if train_mid is None:
         raise ULocError("fuse needs the training sequences (their positions define the map)")
@@ -74,16 +76,15 @@ def fuse(cfg):
     posed = well_posed(dm, int(cfg.heard_anchors))
     pred, use_geo = fuse_predictions(learned, geometry, dm, train_mid, radius, sigma_max, posed,
                                      float(cfg.min_heard_frac))
-    target = split.y[ends]
-    predictions = {"seq": split.seq_ids, "end": ends, "pred": pred, "target": target}
     extra = {"fuse/frac_geometry": float(use_geo.mean())}
     for i, name in enumerate(split.names):
         extra[f"fuse/frac_geometry/{name}"] = float(use_geo[split.seq_ids == i].mean())
-    name = (f"{common.run_name(str(cfg.learned), cfg.learned_name, 'model.name')}+"
-            f"{common.run_name(str(cfg.geometry), cfg.geometry_name, 'method')}")
+    name = (f"{reporting.run_name(str(cfg.learned), cfg.learned_name, 'model.name')}+"
+            f"{reporting.run_name(str(cfg.geometry), cfg.geometry_name, 'method')}")
     print(f"[uloc] fused: geometry taken for {100 * extra['fuse/frac_geometry']:.1f} % of the windows "
           f"(off the training map by > {radius:g} m with >= {cfg.heard_anchors} anchors heard in >= "
           f"{100 * float(cfg.min_heard_frac):g} % of the rows" + (f", or learner σ > {sigma_max:g} m" if sigma_max else "")
           + ")", flush=True)
-    metrics = common.finish_estimates(cfg, dm, predictions, name, common.run_tags(cfg, dm, name), extra)
-    return metrics, {"datamodule": dm, "predictions": predictions}
+    est = base.with_pred(pred).renamed(name)
+    metrics = reporting.finish_run(cfg, est, dm, tracking.run_tags(cfg, dm, name), extra)
+    return metrics, {"datamodule": dm, "estimates": est}

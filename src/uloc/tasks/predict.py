@@ -20,9 +20,10 @@ from omegaconf import DictConfig
 
 from uloc.errors import ULocError
 from uloc.evaluation import scoring
-from uloc.models.module import UNIT_SCALE
+from uloc.evaluation.estimates import Layout
+from uloc.evaluation.scoring import UNIT_SCALE
 from uloc.models.streaming import make_stream
-from uloc.tasks import common
+from uloc.tasks import builders, reporting, resources
 from uloc.tasks.test import data_config, load_module
 
 log = logging.getLogger("uloc")
@@ -30,7 +31,7 @@ log = logging.getLogger("uloc")
 
 def _columns(dm, prefix: str, values: np.ndarray) -> dict[str, np.ndarray]:
     """The tags' columns as in ``predictions.csv``, plus the midpoint for predicted positions."""
-    out = common.position_columns(dm, prefix, values)
+    out = dict(zip(Layout.of(dm).columns(prefix), np.asarray(values).T, strict=True))
     if dm.num_tags > 1 and prefix == "pred":
         mid = dm.midpoints(values)
         out.update({f"pred_mid{ax}": mid[:, j] for j, ax in enumerate("xyz"[: dm.pos_dim])})
@@ -71,11 +72,11 @@ def _stream(model, x: torch.Tensor, seq_len: int, mode: str, compile: bool):
 
 
 def predict(cfg: DictConfig) -> tuple[dict[str, float], dict]:
-    common.quiet_known_warnings()
-    common.set_threads()
+    resources.quiet_known_warnings()
+    resources.set_threads()
     ckpt, model = load_module(cfg.ckpt_path)
     model.eval()
-    dm = common.build_datamodule(data_config(cfg, ckpt))
+    dm = builders.build_datamodule(data_config(cfg, ckpt))
     dm.set_scaler(model.scaler_state())
     path = Path(str(cfg.input))
     if not path.is_file():
@@ -105,7 +106,7 @@ def predict(cfg: DictConfig) -> tuple[dict[str, float], dict]:
     frame.update(_columns(dm, "pred", pos))
     if std is not None:
         frame.update(_columns(dm, "std", std))
-    out = Path(str(cfg.out)) if cfg.get("out") else common.output_dir(cfg) / "predictions.csv"
+    out = Path(str(cfg.out)) if cfg.get("out") else reporting.output_dir(cfg) / "predictions.csv"
     out.parent.mkdir(parents=True, exist_ok=True)
     pd.DataFrame(frame).to_csv(out, index=False, float_format="%.6f")
 

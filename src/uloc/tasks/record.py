@@ -122,7 +122,7 @@ def run_command(cfg: DictConfig, out: Path) -> tuple[str | None, bool]:
 
 def write_run_info(out: Path, cfg: DictConfig, mlf=None, history: dict | None = None) -> Path:
     """Write ``out/run.json`` (see the module doc); ``mlf``: the run's MLflow logger, if any;
-    ``history``: its metrics per epoch as ``uloc.tasks.common.metric_history`` read them."""
+    ``history``: its metrics per epoch as ``uloc.tasks.tracking.metric_history`` read them."""
     import torch
 
     command, resumed = run_command(cfg, out)

@@ -31,7 +31,8 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf, open_dict
 
 from uloc.errors import ULocError
-from uloc.tasks import common
+from uloc.mlflow_store import prepare_mlflow_store
+from uloc.tasks import builders, reporting, resources, tracking
 
 log = logging.getLogger("uloc")
 
@@ -155,13 +156,13 @@ class ParentRun:
     def __init__(self, cfg: DictConfig, experiment: str, tags: dict[str, str]):
         self.client = self.run_id = None
         lcfg = (cfg.get("logger") or {}).get("mlflow")
-        if lcfg is None or not common.is_global_zero():
+        if lcfg is None or not tracking.is_global_zero():
             return
         import mlflow
 
         self.uri = str(lcfg.tracking_uri)
         try:
-            common.prepare_mlflow_store(lcfg, experiment)
+            prepare_mlflow_store(lcfg, experiment)
             self.client = mlflow.MlflowClient(self.uri)
             exp = self.client.get_experiment_by_name(experiment)
             run = self.client.create_run(exp.experiment_id, run_name=f"run-{tags['recipe']}-s{tags['seed']}", tags=tags)
@@ -224,13 +225,13 @@ def _stage_command(task: str, overrides: list[str]) -> str:
 
 def run(cfg: DictConfig) -> tuple[dict[str, float], dict]:
     """Run ``cfg.recipe``'s stages in order; returns (the final stage's metrics, objects)."""
-    common.quiet_known_warnings()
+    resources.quiet_known_warnings()
     stages = check_recipe(cfg.get("recipe"))
     recipe = cfg.recipe
     name, final = str(recipe.name), str(recipe.get("final") or list(stages)[-1])
     experiment = str(cfg.get("experiment_name") or "uloc")
     reuse = _reuse(cfg, stages)
-    run_dir = common.output_dir(cfg)
+    run_dir = reporting.output_dir(cfg)
     from uloc.evaluation.aggregate import current_sweep_id
 
     tags = {"task": "run", "recipe": name, "model": name, "seed": str(cfg.seed)}
@@ -310,7 +311,7 @@ def _final_tags(folder: Path) -> dict[str, str]:
 
 
 def _params(cfg: DictConfig) -> dict[str, str]:
-    return {k: v for k, v in common.flatten(common.plain(cfg)).items() if not k.startswith(common.NOT_PARAMS)}
+    return {k: v for k, v in tracking.flatten(builders.plain(cfg)).items() if not k.startswith(tracking.NOT_PARAMS)}
 
 
 def _write_run_info(cfg, run_dir: Path, name: str, stages: dict, summary: dict, outputs: dict, parent) -> Path:
@@ -322,7 +323,7 @@ def _write_run_info(cfg, run_dir: Path, name: str, stages: dict, summary: dict, 
     info = json.loads(path.read_text())
     if parent.run_id:
         info["mlflow"] = {"run_id": parent.run_id, "experiment": parent.experiment, "tracking_uri": parent.uri}
-    info["recipe"] = {"name": name, "config": common.plain(cfg.recipe),
+    info["recipe"] = {"name": name, "config": builders.plain(cfg.recipe),
                       "stages": {s: {**summary.get(s, {}), "folder": str(outputs.get(s, ""))} for s in stages}}
     path.write_text(json.dumps(info, indent=1) + "\n")
     return path

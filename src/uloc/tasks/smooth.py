@@ -19,11 +19,13 @@ from omegaconf import DictConfig, open_dict
 
 from uloc.errors import ULocError
 from uloc.evaluation import scoring
+from uloc.evaluation.estimates import Estimates
+from uloc.evaluation.scoring import UNIT_SCALE
 from uloc.evaluation.smoothing import RATIO_GRID, choose_ratio, filter_windows
-from uloc.models.module import UNIT_SCALE
-from uloc.tasks import common
+from uloc.tasks import builders, reporting, resources, tracking
 from uloc.tasks.predict import _batch
 from uloc.tasks.test import check_dims, data_config, load_module
+from uloc.utils import positive
 
 
 def _estimates(model, dm, role: str, batch_size: int):
@@ -47,15 +49,15 @@ def _from_checkpoint(cfg: DictConfig, ckpt: dict) -> None:
 
 
 def smooth(cfg: DictConfig) -> tuple[dict[str, float], dict]:
-    common.quiet_known_warnings()
-    common.set_threads()
+    resources.quiet_known_warnings()
+    resources.set_threads()
     ckpt, model = load_module(cfg.ckpt_path)
     model.eval()
     _from_checkpoint(cfg, ckpt)
-    gap = common.positive(cfg.gap, "gap", "must be a positive number of seconds")
-    ratio = common.positive(cfg.ratio, "ratio", "must be a positive number (1/s³), or null to choose it on validation",
+    gap = positive(cfg.gap, "gap", "must be a positive number of seconds")
+    ratio = positive(cfg.ratio, "ratio", "must be a positive number (1/s³), or null to choose it on validation",
                             optional=True)
-    dm = common.build_datamodule(data_config(cfg, ckpt))
+    dm = builders.build_datamodule(data_config(cfg, ckpt))
     dm.set_scaler(model.scaler_state())
     dm.setup("fit")
     check_dims(cfg.ckpt_path, model, dm)
@@ -89,6 +91,6 @@ def smooth(cfg: DictConfig) -> tuple[dict[str, float], dict]:
     base = str(model.hparams.get("name") or type(model.net).__name__)
     name = f"{base}+cv"
     print(f"[uloc] test RMSE unfiltered: {raw['smooth/test_unfiltered']:.3f} {unit} (the filtered table follows)")
-    predictions = {"seq": seq, "end": ends, "pred": pred, "target": target}
-    metrics = common.finish_estimates(cfg, dm, predictions, name, common.run_tags(cfg, dm, name), extra)
-    return metrics, {"datamodule": dm, "model": model, "predictions": predictions, "scores": scores}
+    est = Estimates.of_split(name, dm, pred, ends)
+    metrics = reporting.finish_run(cfg, est, dm, tracking.run_tags(cfg, dm, name), extra)
+    return metrics, {"datamodule": dm, "model": model, "estimates": est, "scores": scores}

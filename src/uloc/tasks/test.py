@@ -5,10 +5,12 @@ from __future__ import annotations
 import lightning as L
 from omegaconf import DictConfig, OmegaConf
 
+from uloc.callbacks.collect import WindowCollector
 from uloc.checkpoint import load_checkpoint
 from uloc.errors import ULocError
 from uloc.models.module import UWBLocalizer
-from uloc.tasks import common
+from uloc.tasks import builders, reporting, resources, tracking
+from uloc.tasks.fit import test_model
 
 
 def data_config(cfg: DictConfig, ckpt: dict) -> DictConfig:
@@ -19,7 +21,7 @@ def data_config(cfg: DictConfig, ckpt: dict) -> DictConfig:
     stored = ckpt.get("uloc_config") or {}
     if "data" not in stored:
         raise ULocError(f"ckpt_path {cfg.ckpt_path}: no data config stored, pass data=<name>")
-    merged = OmegaConf.create({"paths": common.plain(cfg.paths), "data": stored["data"]})
+    merged = OmegaConf.create({"paths": builders.plain(cfg.paths), "data": stored["data"]})
     return merged.data
 
 
@@ -44,20 +46,19 @@ def check_dims(path, model: UWBLocalizer, dm) -> None:
 
 
 def test(cfg: DictConfig) -> tuple[dict[str, float], dict]:
-    common.quiet_known_warnings()
-    common.set_threads()
+    resources.quiet_known_warnings()
+    resources.set_threads()
     L.seed_everything(int(cfg.seed), workers=True, verbose=False)
     ckpt, model = load_module(cfg.ckpt_path)
-    dm = common.build_datamodule(data_config(cfg, ckpt))
+    dm = builders.build_datamodule(data_config(cfg, ckpt))
     dm.set_scaler(model.scaler_state())
     dm.setup("test")
     check_dims(cfg.ckpt_path, model, dm)
     name = str(model.hparams.get("name") or type(model.net).__name__)
-    common.describe_model(model, name)
-    loggers = common.build_loggers(cfg, common.run_tags(cfg, dm, name))
-    trainer = common.build_trainer(cfg, [], loggers)
-    with common.run_state(cfg, loggers):
-        common.log_params(loggers, cfg)
-        trainer.test(model, datamodule=dm, verbose=False)
-        metrics = common.finish_test(cfg, model, dm, loggers)
+    reporting.describe_model(model, name)
+    loggers = builders.build_loggers(cfg, tracking.run_tags(cfg, dm, name))
+    trainer = builders.build_trainer(cfg, [WindowCollector()], loggers)
+    with tracking.run_state(cfg, loggers):
+        tracking.log_params(loggers, cfg)
+        metrics = test_model(cfg, model, dm, trainer, loggers)
     return metrics, {"datamodule": dm, "model": model, "trainer": trainer, "loggers": loggers}
