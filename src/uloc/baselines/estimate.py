@@ -109,10 +109,8 @@ def _stop(pool: ProcessPoolExecutor) -> None:
 def _in_process(jobs: dict[str, Job]) -> dict[str, np.ndarray]:
     """The jobs solved one after another in this process, its BLAS on one thread as in the
     workers (restored after). GO's BLAS calls are on one window's vectors, too small to share out,
-    and OpenBLAS's threads wait for each other actively: measured on a 2-core EPYC, one ntu_day_10
-    window took 28 s on two threads against 10 s on one while another job held the other core,
-    and 12-13 s against 10-12 s on an idle machine (a run with n_jobs=1 beside a fit took 62 min
-    where two worker processes take 8-11)."""
+    and OpenBLAS's threads wait for each other actively, so more threads make a window slower,
+    most of all beside another job (the measurements: docs/experiments.md, Idea 10)."""
     with threadpoolctl.threadpool_limits(1):
         return {name: estimate(job) for name, job in jobs.items()}
 

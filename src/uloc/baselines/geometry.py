@@ -3,9 +3,9 @@
 Rule for steps with few anchors (per tag): with >= 4 anchors heard, solve x, y, z; with 3, solve
 x, y with z from the previous solved step (the anchors of a large flat site constrain z poorly
 anyway); with fewer than 3, hold the previous estimate (the first steps before any solve take
-the first solution). Solving 2-anchor steps too (x, y, branch chosen by the previous step) was
-measured worse on MCD with GO (ntu_day_02 14.9 m against 7.7 m), so they are held. Ranges follow d = scale * |p - anchor| + offset (scale 1, offset 0 for
-surveyed anchors).
+the first solution). Solving 2-anchor steps too (x, y, branch chosen by the previous step)
+measured worse on MCD with GO (docs/experiments.md, Classical geometry), so they are held. Ranges
+follow d = scale * |p - anchor| + offset (scale 1, offset 0 for surveyed anchors).
 """
 
 from __future__ import annotations

@@ -32,6 +32,7 @@ from uloc.errors import OptionError
 #: GOConfig's defaults: the ``go`` node of the packaged baseline config
 _DEFAULTS = yaml.safe_load((resources.files("uloc") / "configs" / "baseline.yaml").read_text())["go"]
 LOSSES = ("huber", "cauchy", "linear")
+BACKENDS = ("scipy", "gtsam")
 
 
 @dataclass
@@ -41,6 +42,10 @@ class GOConfig:
     method=go`` runs; :meth:`plain` is range-only GO with every optional prior off. All option
     checks are in :meth:`check`."""
 
+    # the solver of each window: "scipy" (least_squares with a sparse Jacobian, the factor units'
+    # own residuals) or "gtsam" (GTSAM's Levenberg-Marquardt on the same graph of GTSAM's own
+    # factors: uloc.baselines.gtsam_backend)
+    backend: str = _DEFAULTS["backend"]
     sigma_range: float = _DEFAULTS["sigma_range"]  # m
     sigma_acc: float = _DEFAULTS["sigma_acc"]  # m/s^2, constant-velocity prior
     lever: float | None = _DEFAULTS["lever"]  # m between the tags; None: no lever factor
@@ -88,9 +93,8 @@ class GOConfig:
     sigma_learned: float | None = _DEFAULTS["sigma_learned"]
     learned_f_scale: float = _DEFAULTS["learned_f_scale"]
     # ... only at the steps at which no tag hears more than this many anchors (None: at every
-    # step). On MCD, off the training map with about three anchors heard, a prior at every step,
-    # or at the steps where one tag hears two, drew GO onto the learner's wrong place there
-    # (docs/experiments.md, Idea 4)
+    # step): where three or more are heard the geometry fixes the position and a learner off its
+    # training map would only pull GO towards a wrong place (docs/experiments.md, Idea 4)
     learned_max_anchors: int | None = _DEFAULTS["learned_max_anchors"]
     # ... from the learner's running median (None: its raw estimates): per tag and axis over
     # 2 * learned_smooth + 1 steps. The learner's window ends are 50 ms apart and its single-window
@@ -180,6 +184,8 @@ class GOConfig:
         for name in ("sigma_range", "sigma_acc", "sigma_lever", "f_scale", "map_near"):
             real(name)
         real("lever", optional=True, what="a distance in metres > 0")
+        if self.backend not in BACKENDS:
+            bad("backend", f"choose {' or '.join(BACKENDS)}")
         if self.loss not in LOSSES:
             bad("loss", f"choose {', '.join(LOSSES)}")
         count("irls_iters", 1, "a number of rounds >= 1")
@@ -364,9 +370,14 @@ def _residuals(x, factors: list[Factor], shape):
 
 
 def solve_window(window: GOWindow, x0: np.ndarray, cfg: GOConfig, priors=()) -> np.ndarray:
-    """One window's tag positions (T, tags, 3) from the start ``x0`` (T, tags, 3): rounds of
-    reweighting (each factor refreshes what it holds fixed), each a ``least_squares`` solve; then
-    the outlier gate's rounds. ``priors``: further factors, (class, options) pairs."""
+    """One window's tag positions (T, tags, 3) from the start ``x0`` (T, tags, 3) with
+    ``cfg.backend``'s solver. scipy: rounds of reweighting (each factor refreshes what it holds
+    fixed), each a ``least_squares`` solve; then the outlier gate's rounds. ``priors``: further
+    factors, (class, options) pairs."""
+    if cfg.backend == "gtsam":
+        from uloc.baselines import gtsam_backend
+
+        return gtsam_backend.solve_window(window, x0, cfg, priors)
     if (cfg.sigma_height is not None or cfg.sigma_road is not None) and window.ground is None:
         raise ValueError("go.sigma_height and go.sigma_road need the training positions (ground map)")
     factors = _factors(cfg, window, priors)

@@ -236,8 +236,8 @@ def _core(u, delta, A, B, C, backend: str):
     if backend == "kernel" and u.device.type == "cpu" and kernel.available():
         return torch.ops.uloc_scan.fwd(u, delta, A, B, C)  # eager or inside a compiled model
     if torch.compiler.is_compiling():
-        # a compiled model traces the loops into its graph; measured faster here than calling
-        # the standalone compiled kernels between graph pieces (709 vs 549 windows/s training)
+        # a compiled model traces the loops into its graph: faster in training than calling the
+        # standalone compiled kernels between graph pieces (benchmarks/mamba_speed.py)
         return _LoopScanFn.apply(u, delta, A, B, C)
     needs_grad = torch.is_grad_enabled() and any(t.requires_grad for t in (u, delta, A, B, C))
     if backend == "compiled" and _COMPILE_OK and u.device.type in ("cpu", "cuda"):

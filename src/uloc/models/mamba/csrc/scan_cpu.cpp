@@ -30,9 +30,8 @@
 namespace {
 
 // Lanes (channels) per task: one register of float. 16 with AVX-512; 8 on x86-64 without it
-// (AVX2), where GCC does not split 64-byte vectors into two registers well: with 16 lanes, the
-// scan ran 4-5x slower on a 2-core AMD EPYC (AVX2, 2026-12-17; the whole training step, eager:
-// 240 against 577 windows/s in benchmarks/mamba_speed.py, README Speed). The lanes are
+// (AVX2), where GCC does not split 64-byte vectors into two registers well: with 16 lanes the
+// scan ran several times slower on an AVX2 CPU (benchmarks/mamba_speed.py). The lanes are
 // independent channels, so W changes only the order of the final sums over lanes in the backward
 // (dB, dC), at float rounding. Other CPUs keep 16.
 #if defined(__AVX512F__) || !defined(__x86_64__)

@@ -1,0 +1,187 @@
+"""GO on GTSAM (``go.backend=gtsam``): the same factor graph as the scipy back end, solved by
+GTSAM's Levenberg-Marquardt over the same sliding windows (with the stitch and the map start).
+
+Every factor is one of GTSAM's own, so no Python runs per factor inside the solver (a Python
+``CustomFactor`` costs ~300x: docs/gtsam.md in the shared docs):
+
+- ranges: ``RangeFactor3`` between a tag's position key and its anchor's key (the anchor held by
+  ``NonlinearEqualityPoint3``), measured ``(range - offset) / scale`` with sigma ``sigma /
+  scale``, the robust loss as GTSAM's own m-estimator (``noiseModel.Robust``: Huber or Cauchy with
+  threshold ``f_scale`` sigmas); the outlier gate's rounds leave out the ranges whose residual at
+  the last solution exceeds ``outlier_gate`` m (a redescending stage);
+- the lever: ``RangeFactor3`` between the two tags' keys;
+- the learned prior and the stitch: ``PriorFactorPoint3`` (the learned one with a Huber loss of
+  ``learned_f_scale`` sigmas on its whitened distance);
+- the zero-velocity prior: ``BetweenFactorPoint3`` with a zero measurement;
+- the constant-velocity prior (second differences over three keys), the height and road priors
+  (linear in the positions once their map values are held for a round): ``JacobianFactor`` in a
+  ``LinearContainerFactor`` linearized at zero, which is exact for a linear residual.
+
+The height and road priors hold the map's values under the estimate fixed within a round, as in
+the scipy back end, so GO takes ``irls_iters`` rounds when one of them is on (otherwise one, the
+m-estimators reweighting inside the solver), then ``gate_iters`` gated rounds. Further priors
+(``go.priors``) are scipy-only: a factor unit has no GTSAM form.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from uloc.baselines.factors import few_anchors, range_residuals
+
+try:  # an optional dependency of this back end only
+    import gtsam
+except ImportError:  # pragma: no cover - reported when the back end is chosen
+    gtsam = None
+
+
+def available() -> bool:
+    return gtsam is not None
+
+
+def _key(i: int) -> int:
+    return gtsam.symbol("x", i)
+
+
+def _anchor_key(a: int) -> int:
+    return gtsam.symbol("a", a)
+
+
+def _robust(base, loss: str, k: float):
+    if loss == "huber":
+        return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(k), base)
+    if loss == "cauchy":
+        return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(k), base)
+    return base
+
+
+class _Graph:
+    """The factors of one window that stay the same in every round (motion, lever, stitch,
+    learned prior, anchors), built once; :meth:`round_graph` adds the ranges and the map priors
+    of a round."""
+
+    def __init__(self, window, cfg):
+        self.w, self.cfg = window, cfg
+        T, n = window.T, window.n_tags
+        self.T, self.n = T, n
+        self.keys = np.arange(T * n).reshape(T, n)
+        static = gtsam.NonlinearFactorGraph()
+        zero = gtsam.Values()
+        for i in range(T * n):
+            zero.insert(_key(i), np.zeros(3))
+        self.zero = zero
+        for a, anchor in enumerate(window.anchors):
+            static.add(gtsam.NonlinearEqualityPoint3(_anchor_key(a), np.asarray(anchor, float)))
+        unit3 = gtsam.noiseModel.Unit.Create(3)
+        eye = np.eye(3)
+        if n == 2 and cfg.lever is not None:
+            lever = gtsam.noiseModel.Isotropic.Sigma(1, cfg.sigma_lever)
+            for t in range(T):
+                static.add(gtsam.RangeFactor3(_key(self.keys[t, 0]), _key(self.keys[t, 1]), cfg.lever, lever))
+        dt = window.dt
+        if cfg.sigma_speed is not None and T >= 2:
+            for t in range(T - 1):
+                noise = gtsam.noiseModel.Isotropic.Sigma(3, cfg.sigma_speed * dt[t] / window.w_speed[t])
+                for k in range(n):
+                    static.add(gtsam.BetweenFactorPoint3(_key(self.keys[t, k]), _key(self.keys[t + 1, k]),
+                                                         np.zeros(3), noise))
+        if T >= 3:  # the constant-velocity prior's second differences, whitened
+            mid = 0.5 * (dt[:-1] + dt[1:])
+            for t in range(T - 2):
+                c = window.w_acc[t] / (cfg.sigma_acc * mid[t])
+                blocks = (c / dt[t] * eye, -c * (1 / dt[t] + 1 / dt[t + 1]) * eye, c / dt[t + 1] * eye)
+                for k in range(n):
+                    jf = gtsam.JacobianFactor(_key(self.keys[t, k]), blocks[0], _key(self.keys[t + 1, k]), blocks[1],
+                                              _key(self.keys[t + 2, k]), blocks[2], np.zeros(3), unit3)
+                    static.add(gtsam.LinearContainerFactor(jf, zero))
+        if window.stitch is not None:
+            noise = gtsam.noiseModel.Isotropic.Sigma(3, cfg.sigma_stitch)
+            for t in range(len(window.stitch)):
+                for k in range(n):
+                    static.add(gtsam.PriorFactorPoint3(_key(self.keys[t, k]), np.asarray(window.stitch[t, k]), noise))
+        if window.learned is not None and cfg.sigma_learned is not None:
+            on = np.ones(T, bool) if cfg.learned_max_anchors is None else few_anchors(window.ranges,
+                                                                                      cfg.learned_max_anchors)
+            sigma = np.broadcast_to(cfg.sigma_learned if window.learned_sigma is None
+                                    else np.asarray(window.learned_sigma, float), (T, n))
+            huber = gtsam.noiseModel.mEstimator.Huber.Create(cfg.learned_f_scale)
+            for t in np.flatnonzero(on):
+                for k in range(n):
+                    p = window.learned[t, k]
+                    if np.isfinite(p).all():
+                        noise = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Isotropic.Sigma(3, sigma[t, k]))
+                        static.add(gtsam.PriorFactorPoint3(_key(self.keys[t, k]), np.asarray(p, float), noise))
+        self.static = static
+        # the ranges: (step, tag, anchor) of each heard one, its measurement and sigma
+        heard = np.argwhere(window.ranges > 0)
+        a = heard[:, 2]
+        self.heard = heard
+        self.measured = (window.ranges[heard[:, 0], heard[:, 1], a] - window.offset[a]) / window.scale[a]
+        self.sigma = np.broadcast_to(window.sigma, (len(heard),)) / window.scale[a]
+
+    def round_graph(self, P: np.ndarray, gate: bool) -> gtsam.NonlinearFactorGraph:
+        """This round's graph: the static factors, the ranges (without those the gate removes at
+        ``P``), and the height / road priors at ``P``'s map values."""
+        w, cfg = self.w, self.cfg
+        graph = gtsam.NonlinearFactorGraph(self.static)
+        keep = np.ones(len(self.heard), bool)
+        if gate:  # residuals in metres at the last solution
+            r = range_residuals(P, w.ranges, w.anchors, w.scale, w.offset, 1.0)
+            keep = np.abs(r) <= cfg.outlier_gate
+        for (t, k, a), z, s in zip(self.heard[keep], self.measured[keep], self.sigma[keep], strict=True):
+            noise = _robust(gtsam.noiseModel.Isotropic.Sigma(1, float(s)), cfg.loss, cfg.f_scale)
+            graph.add(gtsam.RangeFactor3(_key(self.keys[t, k]), _anchor_key(int(a)), float(z), noise))
+        one = gtsam.noiseModel.Unit.Create(1)
+        if cfg.sigma_height is not None:
+            z_ground = w.ground(P[..., :2].reshape(-1, 2)).reshape(self.T, self.n)
+            row = np.array([[0.0, 0.0, 1.0 / cfg.sigma_height]])
+            for t, k in np.argwhere(np.isfinite(z_ground)):
+                jf = gtsam.JacobianFactor(_key(self.keys[t, k]), row, np.array([z_ground[t, k] / cfg.sigma_height]), one)
+                graph.add(gtsam.LinearContainerFactor(jf, self.zero))
+        if cfg.sigma_road is not None:
+            on = np.ones(self.T, bool) if cfg.road_max_anchors is None else few_anchors(w.ranges, cfg.road_max_anchors)
+            q, n = w.ground.road(P[..., :2].reshape(-1, 2), cfg.road_near)
+            q, n = q.reshape(self.T, self.n, 2), n.reshape(self.T, self.n, 2)
+            for t, k in np.argwhere(on[:, None] & np.isfinite(n).all(axis=-1)):
+                row = np.array([[n[t, k, 0], n[t, k, 1], 0.0]]) / cfg.sigma_road
+                jf = gtsam.JacobianFactor(_key(self.keys[t, k]), row, np.array([float(n[t, k] @ q[t, k]) / cfg.sigma_road]),
+                                          one)
+                graph.add(gtsam.LinearContainerFactor(jf, self.zero))
+        return graph
+
+    def values(self, P: np.ndarray) -> gtsam.Values:
+        values = gtsam.Values()
+        flat = P.reshape(-1, 3)
+        for i in range(len(flat)):
+            values.insert(_key(i), np.asarray(flat[i], float))
+        for a, anchor in enumerate(self.w.anchors):
+            values.insert(_anchor_key(a), np.asarray(anchor, float))
+        return values
+
+    def positions(self, values: gtsam.Values) -> np.ndarray:
+        return np.stack([values.atPoint3(_key(i)) for i in range(self.T * self.n)]).reshape(self.T, self.n, 3)
+
+
+def solve_window(window, x0: np.ndarray, cfg, priors=()) -> np.ndarray:
+    """One window's tag positions (T, tags, 3) from the start ``x0``, on GTSAM (see the module
+    doc); the counterpart of :func:`uloc.baselines.go.solve_window`."""
+    if gtsam is None:
+        raise ImportError("go.backend=gtsam needs the gtsam package (pip install gtsam)")
+    if priors:
+        names = ", ".join(cls.__name__ for cls, _ in priors)
+        raise ValueError(f"go.backend=gtsam: the further priors ({names}) have no GTSAM form; use go.backend=scipy")
+    if (cfg.sigma_height is not None or cfg.sigma_road is not None) and window.ground is None:
+        raise ValueError("go.sigma_height and go.sigma_road need the training positions (ground map)")
+    graph = _Graph(window, cfg)
+    rounds = cfg.irls_iters if (cfg.sigma_height is not None or cfg.sigma_road is not None) else 1
+    gate_rounds = 0 if cfg.outlier_gate is None else cfg.gate_iters
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(cfg.max_nfev)
+    params.setRelativeErrorTol(1e-8)
+    params.setAbsoluteErrorTol(1e-10)
+    P = np.asarray(x0, float).reshape(window.T, window.n_tags, 3)
+    for i in range(rounds + gate_rounds):
+        values = graph.values(P)
+        result = gtsam.LevenbergMarquardtOptimizer(graph.round_graph(P, gate=i >= rounds), values, params).optimize()
+        P = graph.positions(result)
+    return P

@@ -1,0 +1,43 @@
+"""GO's GTSAM back end (go.backend=gtsam) against the scipy one on one small problem."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from test_baselines import ConstantPosition, few_anchor_stretch, rmse_mid, simulate
+from uloc.baselines import gtsam_backend
+from uloc.baselines.geometry import multilaterate
+from uloc.baselines.go import GOConfig, GroundMap, graph_optimize
+from uloc.errors import OptionError
+
+pytestmark = pytest.mark.skipif(not gtsam_backend.available(), reason="gtsam not installed")
+
+
+@pytest.mark.slow
+def test_the_two_back_ends_give_the_same_estimates_within_a_centimetre():
+    """Both tags over 240 steps, two windows (stitched), a stretch of 60 steps with two anchors
+    heard, 10 % NLOS ranges: Huber ranges, lever, constant velocity and zero velocity per second,
+    the height prior, the learned prior at the few-anchor steps, the outlier gate. Solved to
+    convergence, the two back ends agree within 1 cm everywhere."""
+    _, anchors, t, pos, ranges = simulate(rows=240, seed=1, nlos=0.1)
+    few = few_anchor_stretch(ranges, 100, 160, np.argsort((ranges > 0).any(1).sum(0))[-2:])
+    init = np.stack([multilaterate(few[:, k], anchors)[0] for k in range(2)], 1)
+    learned = pos + np.random.default_rng(0).normal(0, 0.3, pos.shape)
+    ground = GroundMap(pos.reshape(-1, 3))
+    kw = dict(sigma_speed=0.5, outlier_gate=10.0, motion_dt="time", sigma_height=0.5, sigma_learned=0.2,
+              learned_max_anchors=2, window=120, overlap=30, sigma_stitch=0.1, irls_iters=6, max_nfev=60)
+    out = {b: graph_optimize(t, few, anchors, init, cfg=GOConfig.plain(backend=b, **kw), ground=ground, learned=learned)
+           for b in ("scipy", "gtsam")}
+    assert np.abs(out["scipy"] - out["gtsam"]).max() < 0.01
+    assert rmse_mid(out["gtsam"], pos) < 0.6
+
+
+def test_gtsam_back_end_refuses_what_it_cannot_do():
+    _, anchors, t, pos, ranges = simulate(rows=40, seed=1)
+    init = np.stack([multilaterate(ranges[:, k], anchors)[0] for k in range(2)], 1)
+    with pytest.raises(ValueError, match="no GTSAM form"):
+        graph_optimize(t, ranges, anchors, init, cfg=GOConfig.plain(backend="gtsam"),
+                       priors=[(ConstantPosition, {})])
+    with pytest.raises(OptionError, match=r"go.backend=ceres: choose scipy or gtsam"):
+        graph_optimize(t, ranges, anchors, init, cfg=GOConfig.plain(backend="ceres"))
