@@ -1,0 +1,307 @@
+"""The numeric tables of README.md and docs/results.md, generated from the committed result files.
+
+    python docs/build_results.py           # rewrite the tables between their marker comments
+    python docs/build_results.py --check   # exit 1, with a diff, where the committed text differs
+
+Each table sits between ``<!-- results:<name> -->`` and ``<!-- /results:<name> -->``; only the
+text between the markers is rewritten, the prose around it is left as it is. Every mean ± std is
+the one ``python -m uloc aggregate files=...`` prints: the result files read by
+``uloc.evaluation.aggregate.read_result_files`` (one group per file name less its ``_seed<n>``),
+mean and standard deviation over the seeds (ddof=1) by ``uloc.evaluation.aggregate.seed_stats``.
+The paper's numbers are the constants below (the ULOC paper's tables, as quoted in the data
+README, ../shared/data/README.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import difflib
+import math
+import re
+import sys
+from pathlib import Path
+
+import pandas as pd
+
+from uloc.evaluation.aggregate import GROUP_TAGS, read_result_files, seed_stats
+
+ROOT = Path(__file__).resolve().parents[1]
+
+MCD = ("ntu_day_02", "ntu_day_10", "ntu_night_04", "ntu_night_13")
+UNCOVERED = ("ntu_day_10", "ntu_night_04")  # the test sequences with parts > 10 m off the training map
+RONET = ("02-38", "fast-02-27")
+
+#: the paper's MCD results, metres, mean of five seeds (its ntu_night_02 is absent from our copy)
+PAPER_MCD = {
+    "GO": {"ntu_day_02": 19.97, "ntu_day_10": 22.55, "ntu_night_04": 10.47, "ntu_night_13": 16.84},
+    "BiLSTM": {"ntu_day_02": 3.65, "ntu_day_10": 7.17, "ntu_night_04": 4.16, "ntu_night_13": 4.23},
+    "ULOC": {"ntu_day_02": 1.59, "ntu_day_10": 2.90, "ntu_night_04": 2.02, "ntu_night_13": 1.75},
+}
+#: the paper's RoNet results, centimetres, both test files
+PAPER_RONET = {"ULOC": 3.06, "BiLSTM": 3.77}
+
+#: result-file groups: name -> (file patterns relative to the repository root, merge=)
+GROUPS = {
+    "go_nopriors": (["results/2026-12-14/mcd_go_nopriors.json"], None),
+    "go_default": (["results/2026-12-14/mcd_go_default.json"], None),
+    "bilstm_150": (["results/2026-12-15/mcd_bilstm_150ep_seed*.json"], None),
+    "mamba_20": (["results/2026-12-14/mcd_mamba_20ep_seed*.json"], None),
+    "mamba_150": (["results/2026-12-14/mcd_mamba_150ep_seed0.json"], None),
+    "learner": (["results/2026-12-1?/mcd_mamba_go_prior_mcd_seed*.json"], None),
+    "prior_jump": (["results/2026-12-13/mcd_go_power_prior_jump_seed*.json"], None),
+    "prior_time": (["results/2026-12-1?/mcd_go_power_prior_time_seed*.json"], None),
+    "prior_time_stitch": (["results/2026-12-14/mcd_go_power_prior_time_stitch_seed*.json"], None),
+    "best": (["results/2026-12-14/mcd_go_power_place_prior_time_stitch_seed*.json"], None),
+    "ronet_cosine150": (["results/2026-12-14/ronet_mamba_cosine150_seed*.json"], None),
+    "ronet_cosine60": (["results/2026-12-14/ronet_mamba_cosine60_seed*.json"], None),
+    "ronet_bilstm_cosine30": (["results/2026-12-14/ronet_bilstm_cosine30_seed*.json"], None),
+    "ronet_bilstm_150": (["results/2026-12-15/ronet_bilstm_150ep_seed*.json"], None),
+    "ronet_mamba_steps": (["results/2026-12-18/ronet_mamba_150ep_seed*.json",
+                           "results/2026-12-18/ronet_mamba_60ep_seed*.json"],
+                          {"ronet_mamba_steps": ["ronet_mamba_150ep", "ronet_mamba_60ep"]}),
+}
+
+
+class Group:
+    """One configuration's result files: per metric the mean, std (ddof=1) and n over its seeds,
+    and each seed's value."""
+
+    def __init__(self, name: str):
+        patterns, merge = GROUPS[name]
+        results = read_result_files([str(ROOT / p) for p in patterns], merge)
+        groups = {r["group"] for r in results}
+        if len(groups) != 1:
+            raise SystemExit(f"build_results: {name}: expected one result-file group, found {sorted(groups)}")
+        self.name, self.patterns = name, patterns
+        self.seeds = sorted(r["seed"] for r in results if r["seed"] is not None)
+        self.per_seed = {r["seed"]: r["metrics"] for r in results}
+        rows = [{**dict.fromkeys(GROUP_TAGS, ""), "metric": k, "value": v,
+                 "seed": -1 if r["seed"] is None else r["seed"]}
+                for r in results for k, v in r["metrics"].items()]
+        stats = seed_stats(pd.DataFrame(rows), seed_label=lambda x: "-" if x < 0 else str(x))
+        self.stats = {row.metric: (float(row["mean"]), float(row["std"]), int(row["n"]))
+                      for _, row in stats.iterrows()}
+
+    def mean(self, metric: str) -> float:
+        return self.stats[metric][0]
+
+    def cell(self, metric: str) -> str:
+        """``mean ± std`` over the seeds (``mean`` for one file)."""
+        mean, std, n = self.stats[metric]
+        return f"{mean:.2f} ± {std:.2f}" if n > 1 and math.isfinite(std) else f"{mean:.2f}"
+
+    def seed(self, s: int, metric: str) -> str:
+        return f"{self.per_seed[s][metric]:.2f}"
+
+    def uncovered(self, seed: int | None = None) -> str:
+        """The uncovered parts' RMSE, ntu_day_10 / ntu_night_04 (the mean over the seeds, or one seed's)."""
+        if seed is None:
+            return " / ".join(f"{self.mean(f'test/rmse_uncovered/{s}'):.2f}" for s in UNCOVERED)
+        return " / ".join(self.seed(seed, f"test/rmse_uncovered/{s}") for s in UNCOVERED)
+
+    def seeds_label(self) -> str:
+        s = self.seeds
+        if not s:
+            return "–"
+        if len(s) > 2 and s == list(range(s[0], s[-1] + 1)):
+            return f"{s[0]}–{s[-1]}"
+        return ", ".join(map(str, s))
+
+    def files(self) -> str:
+        return ", ".join(f"`{p}`" for p in self.patterns)
+
+
+_cache: dict[str, Group] = {}
+
+
+def group(name: str) -> Group:
+    if name not in _cache:
+        _cache[name] = Group(name)
+    return _cache[name]
+
+
+def bold(text: str, on: bool = True) -> str:
+    return f"**{text}**" if on and text else text
+
+
+def table(head: list[str], rows: list[list[str]], right_from: int = 1, text_last: bool = False) -> str:
+    """A Markdown table: the first ``right_from`` columns (and the last with ``text_last``) left-aligned,
+    the numbers right-aligned."""
+    align = ["---"] * right_from + ["---:"] * (len(head) - right_from - text_last) + ["---"] * text_last
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join(align) + "|"]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def seeds_name(name: str) -> str:
+    g = group(name)
+    return f"seed {g.seeds[0]}" if len(g.seeds) == 1 else f"seeds {g.seeds_label()}"
+
+
+# --- README.md ---------------------------------------------------------------------------------
+
+def mcd_headline() -> str:
+    """The README's headline: the paper, the paper's models as trained here, our best recipe."""
+    cols = [("bilstm_150", "BiLSTM, 150 epochs"), ("mamba_20", "Mamba, 20 epochs"),
+            ("best", "best recipe")]
+    head = ["sequence", "paper GO", "paper BiLSTM", "paper ULOC"] + [bold(f"{t}, {seeds_name(n)}", n == "best")
+                                                                    for n, t in cols]
+    rows = []
+    for seq in MCD:
+        rows.append([seq] + [f"{PAPER_MCD[m][seq]:.2f}" for m in ("GO", "BiLSTM", "ULOC")]
+                    + [bold(group(n).cell(f"test/rmse/{seq}"), n == "best") for n, _ in cols])
+    rows.append(["uncovered day_10 / night_04", "–", "–", "–"] + [group(n).uncovered() for n, _ in cols])
+    return table(head, rows)
+
+
+def mcd_best_print() -> str:
+    """What ``python -m uloc run recipe=mcd_best`` prints at its end (the per-sequence table of
+    ``uloc.tasks.run._print_summary``), with seed 0's committed numbers."""
+    best = group("best")
+    lines = [f"{'sequence':<16} {'RMSE m':>9} {'paper ULOC':>12}"]
+    for seq in MCD:
+        lines.append(f"{seq:<16} {best.per_seed[0][f'test/rmse/{seq}']:>9.2f} {PAPER_MCD['ULOC'][seq]:>12.2f}")
+    return "```\n" + "\n".join(lines) + "\n```"
+
+
+def mcd_best_range() -> str:
+    best = group("best")
+    ours = " / ".join(best.cell(f"test/rmse/{s}") for s in MCD)
+    paper = " / ".join(f"{PAPER_MCD['ULOC'][s]:.2f}" for s in MCD)
+    per_seed = "; ".join(f"seed {s} " + " / ".join(best.seed(s, f"test/rmse/{q}") for q in MCD)
+                         for s in best.seeds)
+    return (f"Over {seeds_name('best')} of the committed files: **{ours} m** against the paper's "
+            f"ULOC {paper} m ({per_seed}).")
+
+
+def ronet_headline() -> str:
+    ours, bilstm = group("ronet_cosine150"), group("ronet_bilstm_150")
+    return (f"RoNet (centimetres, both test files; trained on three of RoNet's validation files, as its "
+            f"training files are absent from our copy): our Mamba recipe, `python -m uloc fit "
+            f"experiment=ronet_cosine150 seed=<s>`, **{ours.cell('test/rmse_cm')}** over {seeds_name('ronet_cosine150')} "
+            f"({ours.mean('test/rmse_cm'):.3f} unrounded, far inside the seeds' spread; chosen on these test files, "
+            f"as RoNet has no hold-out) against the paper's ULOC {PAPER_RONET['ULOC']:.2f}; the paper's BiLSTM as trained here (150 epochs) "
+            f"{bilstm.cell('test/rmse_cm')} against the paper's {PAPER_RONET['BiLSTM']:.2f} "
+            f"([results](docs/results.md#ronet)).")
+
+
+# --- docs/results.md ---------------------------------------------------------------------------
+
+def mcd_main() -> str:
+    cols = [("go_nopriors", "GO, no priors"), ("go_default", "GO (default)"),
+            ("bilstm_150", "BiLSTM, 150 epochs"), ("mamba_20", "Mamba, 20 epochs"),
+            ("mamba_150", "Mamba, 150 epochs"),
+            ("learner", "Mamba + Gaussian head, cosine LR, 20 epochs"), ("best", "best recipe")]
+
+    def title(name: str, text: str) -> str:
+        return bold(text if not group(name).seeds else f"{text}, {seeds_name(name)}", name == "best")
+
+    head = ["sequence", "paper GO", "paper BiLSTM", "paper ULOC"] + [title(n, t) for n, t in cols]
+    rows = []
+    for seq in MCD:
+        rows.append([seq] + [f"{PAPER_MCD[m][seq]:.2f}" for m in ("GO", "BiLSTM", "ULOC")]
+                    + [bold(group(n).cell(f"test/rmse/{seq}"), n == "best") for n, _ in cols])
+    rows.append(["uncovered day_10 / night_04 (mean)", "–", "–", "–"] + [group(n).uncovered() for n, _ in cols])
+    rows.append(["overall (all test windows)", "–", "–", "–"] + [group(n).cell("test/rmse") for n, _ in cols])
+    return table(head, rows)
+
+
+def mcd_best_seeds() -> str:
+    best = group("best")
+    head = (["sequence"] + [f"seed {s}" for s in best.seeds]
+            + [f"**mean ± std, {seeds_name('best')}**", "frame G", "paper ULOC"])
+    rows = []
+    for seq in MCD:
+        rows.append([seq] + [best.seed(s, f"test/rmse/{seq}") for s in best.seeds]
+                    + [bold(best.cell(f"test/rmse/{seq}")), best.cell(f"test/rmse_G/{seq}"),
+                       f"{PAPER_MCD['ULOC'][seq]:.2f}"])
+    rows.append(["uncovered day_10 / night_04"] + [best.uncovered(s) for s in best.seeds]
+                + [best.uncovered(), "", "–"])
+    return table(head, rows)
+
+
+#: the steps from the learner alone to the best recipe: (group, what the step adds)
+STEPS = [
+    ("learner", "the learner alone"),
+    ("prior_jump", "GO + power range model + the learner as prior, without its jumps "
+                   "(`ranging.model=power learned=... seed=<s>`; Ideas 4, 5, 8)"),
+    ("prior_time", "+ the motion priors per second (`go.motion_dt=time`, Idea 10)"),
+    ("prior_time_stitch", "+ each window started where the last one ended (`go.sigma_stitch=0.1`, Idea 11)"),
+    ("best", "+ each anchor's range spread by place (`ranging.place_cell=10`, Idea 12): **the best recipe**"),
+]
+
+
+def mcd_steps() -> str:
+    head = ["step", "seeds"] + list(MCD) + ["uncovered day_10 / night_04", "result files (`aggregate files=...`)"]
+    rows = [[text, group(n).seeds_label()] + [group(n).cell(f"test/rmse/{s}") for s in MCD]
+            + [group(n).uncovered(), group(n).files()] for n, text in STEPS]
+    return table(head, rows, right_from=2, text_last=True)
+
+
+def ronet() -> str:
+    main = group("ronet_cosine150")
+    cols = [("ronet_cosine60", "60 epochs (cosine)"), ("ronet_bilstm_cosine30", "BiLSTM, 30 epochs (cosine)"),
+            ("ronet_bilstm_150", "BiLSTM, 150 epochs (the paper's steps)"),
+            ("ronet_mamba_steps", "Mamba, the paper's steps (seed 0: 150 epochs; 1–4: cut to 60)")]
+    head = (["test file"] + [f"seed {s}" for s in main.seeds]
+            + [f"**mean ± std, {seeds_name('ronet_cosine150')}**"]
+            + [f"{t}, {seeds_name(n)}" for n, t in cols] + ["paper ULOC", "paper BiLSTM"])
+    rows = []
+    for name, key in [(f, f"test/rmse_cm/{f}") for f in RONET] + [("both", "test/rmse_cm")]:
+        paper = [f"{PAPER_RONET['ULOC']:.2f}", f"{PAPER_RONET['BiLSTM']:.2f}"] if name == "both" else ["", ""]
+        rows.append([name] + [main.seed(s, key) for s in main.seeds] + [bold(main.cell(key))]
+                    + [group(n).cell(key) for n, _ in cols] + paper)
+    return table(head, rows)
+
+
+#: file -> {block name: its generator}
+BLOCKS = {
+    "README.md": {"mcd-headline": mcd_headline, "mcd-best-print": mcd_best_print,
+                  "mcd-best-range": mcd_best_range, "ronet-headline": ronet_headline},
+    "docs/results.md": {"mcd-main": mcd_main, "mcd-best-seeds": mcd_best_seeds, "mcd-steps": mcd_steps,
+                        "ronet": ronet},
+}
+
+
+def rebuild(text: str, blocks: dict, where: str) -> str:
+    """``text`` with each block's generated content between its markers."""
+    for name, make in blocks.items():
+        pattern = re.compile(rf"(<!-- results:{re.escape(name)} -->\n)(.*?)(<!-- /results:{re.escape(name)} -->)",
+                             re.DOTALL)
+        if len(pattern.findall(text)) != 1:
+            raise SystemExit(f"build_results: {where}: expected one <!-- results:{name} --> ... "
+                             f"<!-- /results:{name} --> pair")
+        body = make()
+        text = pattern.sub(lambda m, body=body: m.group(1) + body + "\n" + m.group(3), text)
+    return text
+
+
+def generated() -> dict[str, tuple[str, str]]:
+    """Per file (relative to the repository root): (its committed text, the text with the tables rebuilt)."""
+    out = {}
+    for rel, blocks in BLOCKS.items():
+        text = (ROOT / rel).read_text(encoding="utf-8")
+        out[rel] = (text, rebuild(text, blocks, rel))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--check", action="store_true", help="exit 1 with a diff where a file differs")
+    args = parser.parse_args(argv)
+    status = 0
+    for rel, (old, new) in generated().items():
+        if old == new:
+            continue
+        if args.check:
+            status = 1
+            sys.stdout.writelines(difflib.unified_diff(old.splitlines(keepends=True), new.splitlines(keepends=True),
+                                                       f"{rel} (committed)", f"{rel} (from results/)"))
+        else:
+            (ROOT / rel).write_text(new, encoding="utf-8")
+            print(f"rewrote the tables of {rel}")
+    return status
+
+
+if __name__ == "__main__":
+    sys.exit(main())
