@@ -68,6 +68,11 @@ def test_a_recipe_runs_as_one_parent_run_and_resumes(tmp_path, capsys):
 
     found = find_runs(client, "uloc-demo", {"data": "sim"})
     assert [r.data.tags["model"] for r in found] == ["demo_sim"]  # the stages stay out of the tables
+    from uloc.tasks.aggregate import report_task
+
+    _, report = report_task(compose_cfg(tmp_path / "rep", ["experiment_name=[uloc-demo,uloc-none]", "data_name=sim"],
+                                        "report"))
+    assert set(report["summary"].model) == {"demo_sim"}  # recipes of several experiments in one table
     capsys.readouterr()
     again, _ = run(cfg)
     printed = capsys.readouterr().out

@@ -7,7 +7,7 @@ defaults:
   - _self_
 
 task_name: aggregate
-experiment_name: uloc
+experiment_name: uloc   # an MLflow experiment, or a list, e.g. [uloc-recipe-mcd-best,uloc-recipe-go]
 tracking_uri: ${oc.env:MLFLOW_TRACKING_URI,sqlite:///mlflow.db}
 paths:
   output_dir: ${hydra:runtime.output_dir}

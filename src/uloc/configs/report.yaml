@@ -4,7 +4,7 @@ defaults:
   - _self_
 
 task_name: report
-experiment_name: uloc
+experiment_name: uloc   # an MLflow experiment, or a list, e.g. [uloc-recipe-mcd-best,uloc-recipe-go]
 tracking_uri: ${oc.env:MLFLOW_TRACKING_URI,sqlite:///mlflow.db}
 paths:
   output_dir: ${hydra:runtime.output_dir}

@@ -17,7 +17,7 @@ seed: 0
 # MLflow experiment of the parent run and its stages
 experiment_name: ${recipe.experiment_name}
 # per stage name, a finished run folder of that stage to reuse instead of running it, e.g.
-# reuse='{learner: outputs/run/<time>_mcd_best/learner}'
+# +reuse.learner=outputs/run/<time>_mcd_best_s0/learner
 reuse: {}
 
 hydra:

@@ -49,13 +49,14 @@ def current_sweep_id() -> str | None:
     return path.read_text().strip() if path.is_file() else None
 
 
-def find_runs(client: mlflow.MlflowClient, experiment: str, filters: dict[str, str | None],
+def find_runs(client: mlflow.MlflowClient, experiment: str | list[str], filters: dict[str, str | None],
               seeds: list[int] | None = None) -> list:
     """FINISHED ``fit``, ``baseline``, ``fuse`` and ``run`` (recipe) runs matching the tag filters,
     less a recipe's stages (tagged ``uloc.stage``: the recipe's own run stands for them); per group
     and seed, the latest run."""
-    exp = client.get_experiment_by_name(experiment)
-    if exp is None:
+    names = [experiment] if isinstance(experiment, str) else list(experiment)
+    ids = [e.experiment_id for e in map(client.get_experiment_by_name, names) if e is not None]
+    if not ids:
         return []
     runs = []
     for task in ("fit", "baseline", "fuse", "run"):  # learned models, classical baselines, fusion, recipes
@@ -63,7 +64,7 @@ def find_runs(client: mlflow.MlflowClient, experiment: str, filters: dict[str, s
         for key, value in filters.items():
             if value is not None:
                 clauses.append(f"tags.{key} = '{value}'")
-        runs += client.search_runs([exp.experiment_id], " and ".join(clauses), run_view_type=ViewType.ACTIVE_ONLY,
+        runs += client.search_runs(ids, " and ".join(clauses), run_view_type=ViewType.ACTIVE_ONLY,
                                    order_by=["attributes.start_time DESC"], max_results=5000)
     runs.sort(key=lambda r: r.info.start_time, reverse=True)
     latest = {}
@@ -210,8 +211,9 @@ def write_outputs(summary: pd.DataFrame, out_dir: Path, title: str, stem: str = 
 
 def log_parent(client: mlflow.MlflowClient, experiment: str, runs: list, summary: pd.DataFrame,
                files: tuple[Path, Path], name: str) -> str:
-    """A parent run holding the aggregate; the seeds' runs become its children."""
-    exp = client.get_experiment_by_name(experiment)
+    """A parent run holding the aggregate (in ``experiment``, or the first of a list); the seeds'
+    runs become its children."""
+    exp = client.get_experiment_by_name(experiment if isinstance(experiment, str) else experiment[0])
     tags = {t: ",".join(sorted({r.data.tags.get(t, "") for r in runs})) for t in GROUP_TAGS}
     parent = client.create_run(exp.experiment_id, run_name=name, tags={**tags, "task": "aggregate",
                                "seeds": ",".join(sorted({r.data.tags.get("seed", "") for r in runs}))})

@@ -50,6 +50,17 @@ def _merge(cfg: DictConfig) -> dict | None:
     return {str(k): (OmegaConf.to_container(v) if OmegaConf.is_list(v) else v) for k, v in merge.items()}
 
 
+def _experiments(cfg: DictConfig) -> str | list[str]:
+    """``experiment_name``: one MLflow experiment, or a list of them (e.g. the recipes' own)."""
+    value = cfg.experiment_name
+    if OmegaConf.is_list(value):
+        names = [str(v) for v in value]
+        if not names:
+            raise ULocError("experiment_name=[]: name at least one MLflow experiment")
+        return names
+    return str(value)
+
+
 def aggregate_task(cfg: DictConfig):
     """Mean ± std over the seeds of the matching runs; a parent run with the seeds as children.
     With ``files=``: over those committed result files instead of the store's runs."""
@@ -62,7 +73,7 @@ def aggregate_task(cfg: DictConfig):
         return {}, {"summary": summary, "runs": []}
     if cfg.get("merge") is not None:
         raise ULocError("merge=: joins groups of result files, so it needs files=")
-    summary, runs = aggregate(str(cfg.tracking_uri), str(cfg.experiment_name), _filters(cfg),
+    summary, runs = aggregate(str(cfg.tracking_uri), _experiments(cfg), _filters(cfg),
                               Path(str(cfg.paths.output_dir)), _seeds(cfg),
                               title=" ".join(f"{k}={v}" for k, v in _filters(cfg).items() if v) or "all runs")
     return {}, {"summary": summary, "runs": runs}
@@ -71,7 +82,7 @@ def aggregate_task(cfg: DictConfig):
 def report_task(cfg: DictConfig):
     """The paper's results table (rows: test sequences; columns: models, mean ± std over seeds),
     with frame-G and coverage tables where the runs have them, as Markdown and CSV."""
-    summary, runs = aggregate(str(cfg.tracking_uri), str(cfg.experiment_name), _filters(cfg),
+    summary, runs = aggregate(str(cfg.tracking_uri), _experiments(cfg), _filters(cfg),
                               Path(str(cfg.paths.output_dir)), _seeds(cfg), title=f"Results ({cfg.data_name or 'all data'})",
                               parent=False, stem="report")
     return {}, {"summary": summary, "runs": runs}

@@ -15,8 +15,9 @@ recipe's name (its stages stay out of their tables).
 
 A stage whose folder already holds a finished run is reused, so rerunning the command with the
 same ``hydra.run.dir`` resumes a recipe without re-training; a ``fit`` stage stopped mid-way
-resumes from its ``checkpoints/last.ckpt``; ``reuse='{<stage>: <folder>}'`` takes a finished
-stage from another run folder.
+resumes from its ``checkpoints/last.ckpt``; ``+reuse.<stage>=<folder>`` takes a finished stage
+from another run folder; ``recipe.stages.<stage>.ckpt_path=<file.ckpt>`` tests a trained learner
+instead of fitting it.
 """
 
 from __future__ import annotations

@@ -7,6 +7,7 @@ experiment_name: uloc-demo
 stages:
   learner:
     task: fit
+    ckpt_path: null                 # a trained checkpoint: test it instead of fitting
     overrides:
       - experiment=demo_sim
       - data.root={run_dir}/sim_data    # one simulated data set for both stages

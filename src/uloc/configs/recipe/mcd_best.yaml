@@ -13,6 +13,7 @@ experiment_name: uloc-recipe-mcd-best
 stages:
   learner:
     task: fit
+    ckpt_path: null                 # a trained checkpoint: test it instead of fitting
     overrides:
       - experiment=paper_mcd        # MCD, S = 20, Adam lr 1e-3, batch 64, slamprior labels, both tags
       - model=mamba

@@ -7,6 +7,7 @@ experiment_name: uloc-recipe-paper-mcd-mamba
 stages:
   learner:
     task: fit
+    ckpt_path: null                 # a trained checkpoint: test it instead of fitting
     overrides:
       - experiment=paper_mcd
       - model=mamba
