@@ -53,6 +53,10 @@ def start(problem: GOProblem, go_cfg: GOConfig | None, ranges: np.ndarray | None
 def estimate(job: Job, bar: bool = True) -> np.ndarray:
     """Tag positions (T, tags, 3) in the anchors' frame; ``bar``: a progress bar over GO's windows."""
     problem, cfg = job.problem, job.cfg
+    if job.method == "go" and cfg.mode == "online":  # row by row: no start or second passes
+        from uloc.baselines.online import solve_online
+
+        return solve_online(problem, cfg.check())
     init = start(problem, cfg if job.method == "go" else None)
     if job.method == "multilateration":
         return init

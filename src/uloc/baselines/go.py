@@ -46,6 +46,13 @@ class GOConfig:
     # own residuals) or "gtsam" (GTSAM's Levenberg-Marquardt on the same graph of GTSAM's own
     # factors: uloc.baselines.gtsam_backend)
     backend: str = _DEFAULTS["backend"]
+    # "batch": sliding windows over the whole recording; "online": one row at a time, each row's
+    # estimate as it arrives (uloc.baselines.online, on GTSAM), with a smoother over online_lag s
+    # that starts a new track after online_reset s without any anchor
+    mode: str = _DEFAULTS["mode"]
+    online_lag: float = _DEFAULTS["online_lag"]
+    online_reset: float = _DEFAULTS["online_reset"]
+    online_keep: int = _DEFAULTS["online_keep"]
     sigma_range: float = _DEFAULTS["sigma_range"]  # m
     sigma_acc: float = _DEFAULTS["sigma_acc"]  # m/s^2, constant-velocity prior
     lever: float | None = _DEFAULTS["lever"]  # m between the tags; None: no lever factor
@@ -186,6 +193,11 @@ class GOConfig:
         real("lever", optional=True, what="a distance in metres > 0")
         if self.backend not in BACKENDS:
             bad("backend", f"choose {' or '.join(BACKENDS)}")
+        if self.mode not in ("batch", "online"):
+            bad("mode", "choose batch or online")
+        real("online_lag", what="a time in seconds > 0")
+        real("online_reset", what="a time in seconds > 0")
+        count("online_keep", 3, "a number of rows >= 3")
         if self.loss not in LOSSES:
             bad("loss", f"choose {', '.join(LOSSES)}")
         count("irls_iters", 1, "a number of rounds >= 1")

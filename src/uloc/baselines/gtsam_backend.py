@@ -118,19 +118,25 @@ class _Graph:
         self.heard = heard
         self.measured = (window.ranges[heard[:, 0], heard[:, 1], a] - window.offset[a]) / window.scale[a]
         self.sigma = np.broadcast_to(window.sigma, (len(heard),)) / window.scale[a]
+        self.all_ranges = self._ranges(np.ones(len(heard), bool))
+
+    def _ranges(self, keep: np.ndarray) -> gtsam.NonlinearFactorGraph:
+        cfg, graph = self.cfg, gtsam.NonlinearFactorGraph()
+        for (t, k, a), z, s in zip(self.heard[keep], self.measured[keep], self.sigma[keep], strict=True):
+            noise = _robust(gtsam.noiseModel.Isotropic.Sigma(1, float(s)), cfg.loss, cfg.f_scale)
+            graph.add(gtsam.RangeFactor3(_key(self.keys[t, k]), _anchor_key(int(a)), float(z), noise))
+        return graph
 
     def round_graph(self, P: np.ndarray, gate: bool) -> gtsam.NonlinearFactorGraph:
         """This round's graph: the static factors, the ranges (without those the gate removes at
         ``P``), and the height / road priors at ``P``'s map values."""
         w, cfg = self.w, self.cfg
         graph = gtsam.NonlinearFactorGraph(self.static)
-        keep = np.ones(len(self.heard), bool)
         if gate:  # residuals in metres at the last solution
             r = range_residuals(P, w.ranges, w.anchors, w.scale, w.offset, 1.0)
-            keep = np.abs(r) <= cfg.outlier_gate
-        for (t, k, a), z, s in zip(self.heard[keep], self.measured[keep], self.sigma[keep], strict=True):
-            noise = _robust(gtsam.noiseModel.Isotropic.Sigma(1, float(s)), cfg.loss, cfg.f_scale)
-            graph.add(gtsam.RangeFactor3(_key(self.keys[t, k]), _anchor_key(int(a)), float(z), noise))
+            graph.push_back(self._ranges(np.abs(r) <= cfg.outlier_gate))
+        else:
+            graph.push_back(self.all_ranges)
         one = gtsam.noiseModel.Unit.Create(1)
         if cfg.sigma_height is not None:
             z_ground = w.ground(P[..., :2].reshape(-1, 2)).reshape(self.T, self.n)
@@ -172,7 +178,9 @@ def solve_window(window, x0: np.ndarray, cfg, priors=()) -> np.ndarray:
         raise ValueError(f"go.backend=gtsam: the further priors ({names}) have no GTSAM form; use go.backend=scipy")
     if (cfg.sigma_height is not None or cfg.sigma_road is not None) and window.ground is None:
         raise ValueError("go.sigma_height and go.sigma_road need the training positions (ground map)")
-    graph = _Graph(window, cfg)
+    graph = getattr(window, "gtsam_graph", None)  # a window solved again from another start (map start)
+    if graph is None:
+        graph = window.gtsam_graph = _Graph(window, cfg)
     rounds = cfg.irls_iters if (cfg.sigma_height is not None or cfg.sigma_road is not None) else 1
     gate_rounds = 0 if cfg.outlier_gate is None else cfg.gate_iters
     params = gtsam.LevenbergMarquardtParams()

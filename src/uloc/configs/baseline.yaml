@@ -22,6 +22,11 @@ calibration:
 # result on the test sequences (docs/results.md lists them)
 go:
   backend: scipy      # scipy (least_squares per window) | gtsam (GTSAM's Levenberg-Marquardt, the same graph)
+  mode: batch         # batch (sliding windows over the whole recording) | online (one row at a time, causal:
+                      # GTSAM's incremental fixed-lag smoother, uloc.baselines.online)
+  online_lag: 2.0     # s: the smoother's window (online)
+  online_reset: 5.0   # s without any anchor heard: the track starts again when anchors return (online)
+  online_keep: 200    # rows of estimates kept for smoothed(lag) (online)
   sigma_range: 0.3    # m
   sigma_acc: 2.0      # m/s^2 (constant-velocity prior)
   lever: 0.80         # m between the tags (null: no lever factor)

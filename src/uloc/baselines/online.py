@@ -1,0 +1,268 @@
+"""GO online (``go.mode=online``): GTSAM's incremental fixed-lag smoother fed one row at a time.
+
+Each row adds its factors and its tag keys to an ``IncrementalFixedLagSmoother`` (iSAM2 over the
+last ``go.online_lag`` seconds; older keys are marginalized out), and the estimate of the row's
+own keys right after the update is the row's position, available as it arrives (causal). The
+factors are those of the batch graph (:mod:`uloc.baselines.gtsam_backend`), built per row:
+
+- the row's ranges (``RangeFactor3`` to the anchor keys, the robust loss), less those that
+  disagree with the motion prediction by more than ``go.outlier_gate`` m once the track holds
+  (a predictive gate: the online counterpart of the gate rounds);
+- the lever and the constant-velocity prior to the previous rows (per second with
+  ``go.motion_dt=time``), the height prior at the predicted position; the zero-velocity prior
+  only at rows where no tag hears three anchors: in a causal estimate it would otherwise hold
+  every moving row back towards the previous one (on simulated data at 3 m/s, 0.85 m against
+  0.26 m without it), while through an outage it still holds the position instead of
+  extrapolating;
+- the learned prior where no tag hears more than ``go.learned_max_anchors`` anchors, without
+  the learner's jumps from its running median over the last ``go.learned_jump_window`` rows
+  (causal: past rows only).
+
+Anchors are keys held by ``NonlinearEqualityPoint3`` whose timestamps are renewed each row, so
+the smoother never marginalizes them. Restarts: a row whose update fails (GTSAM's fixed-lag
+smoother has known marginalization failures) and a track that lost every anchor for longer than
+``go.online_reset`` seconds start a new smoother from the row's own estimate (multilateration
+with >= 3 anchors, else the learner's, else the last position); each restart is counted.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import deque
+
+import numpy as np
+
+from uloc.baselines.factors import range_residuals
+from uloc.baselines.geometry import multilaterate
+
+log = logging.getLogger("uloc")
+
+try:
+    import gtsam
+except ImportError:  # pragma: no cover
+    gtsam = None
+
+
+def _key(i: int) -> int:
+    return gtsam.symbol("x", i)
+
+
+def _anchor_key(a: int) -> int:
+    return gtsam.symbol("a", a)
+
+
+class OnlineGO:
+    """Causal GO: :meth:`update` takes one row (its time, ranges (tags, A), optional relative
+    sigmas and the learner's positions (tags, 3) for it) and returns the tags' positions
+    (tags, 3) at that row, in the anchors' frame. ``smoothed(lag)`` returns the estimate of the
+    row ``lag`` rows back, refined by the rows since."""
+
+    def __init__(self, anchors, cfg, n_tags: int = 2, scale=None, offset=None, ground=None, dt_typical: float = 0.05):
+        if gtsam is None:
+            raise ImportError("go.mode=online needs the gtsam package (pip install gtsam)")
+        self.cfg, self.n = cfg, n_tags
+        self.anchors = np.asarray(anchors, float)
+        A = len(self.anchors)
+        self.scale = np.ones(A) if scale is None else np.asarray(scale, float)
+        self.offset = np.zeros(A) if offset is None else np.asarray(offset, float)
+        self.ground, self.dt_typical = ground, float(dt_typical)
+        self.restarts = 0
+        self.rows = 0  # rows seen
+        self._learned = deque(maxlen=2 * cfg.learned_jump_window + 1)
+        self._history: deque = deque(maxlen=max(int(cfg.online_keep), 3))  # (row, t, positions)
+        self._start()
+
+    # -- the smoother ---------------------------------------------------------------------
+    def _start(self):
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(0.01)
+        params.relinearizeSkip = 1
+        self.smoother = gtsam.IncrementalFixedLagSmoother(float(self.cfg.online_lag), params)
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        for a, p in enumerate(self.anchors):
+            graph.add(gtsam.NonlinearEqualityPoint3(_anchor_key(a), p))
+            values.insert(_anchor_key(a), p)
+        self._pending = (graph, values)
+        self._track: list[int] = []  # the rows (key bases) in the current smoother, oldest first
+        self._held = 0  # rows in a row with the track held by geometry (>= 3 anchors)
+        self._since_heard = 0.0
+
+    def _predict(self, t: float) -> np.ndarray | None:
+        """The tags' positions at ``t`` by constant velocity from the last two rows, or None."""
+        if not self._history:
+            return None
+        _, t1, p1 = self._history[-1]
+        if len(self._history) < 2:
+            return p1
+        _, t0, p0 = self._history[-2]
+        if t1 - t0 <= 0:
+            return p1
+        return p1 + (p1 - p0) * min((t - t1) / (t1 - t0), 5.0)
+
+    def _start_point(self, ranges, learned, predicted) -> np.ndarray:
+        """A new track's first positions: multilateration with >= 3 anchors, else the learner's,
+        else the prediction, else the anchors' centroid."""
+        out = np.empty((self.n, 3))
+        for k in range(self.n):
+            p, ok = multilaterate(ranges[None, k], self.anchors, self.scale, self.offset)
+            if ok[0]:
+                out[k] = p[0]
+            elif learned is not None and np.isfinite(learned[k]).all():
+                out[k] = learned[k]
+            elif predicted is not None:
+                out[k] = predicted[k]
+            else:
+                out[k] = self.anchors.mean(axis=0)
+        return out
+
+    def _learned_ok(self, learned) -> np.ndarray | None:
+        """The learner's positions less its jumps (causal running median), or None."""
+        if learned is None:
+            return None
+        learned = np.asarray(learned, float)
+        self._learned.append(learned)
+        if self.cfg.learned_jump is None or len(self._learned) < 3:
+            return learned
+        median = np.nanmedian(np.stack(self._learned), axis=0)
+        out = learned.copy()
+        with np.errstate(invalid="ignore"):
+            out[np.linalg.norm(learned - median, axis=-1) > self.cfg.learned_jump] = np.nan
+        return out
+
+    def update(self, t: float, ranges: np.ndarray, learned: np.ndarray | None = None,
+               rel_sigma: np.ndarray | None = None) -> np.ndarray:
+        cfg, n = self.cfg, self.n
+        ranges = np.asarray(ranges, float)
+        heard = ranges > 0
+        most = int(heard.sum(axis=-1).max())
+        learned = self._learned_ok(learned)
+        predicted = self._predict(t)
+        last_t = self._history[-1][1] if self._history else None
+        self._since_heard = 0.0 if most > 0 else self._since_heard + (0.0 if last_t is None else t - last_t)
+        if self._track and self._since_heard > cfg.online_reset:  # lost: start again when anchors return
+            self.restarts += 1
+            self._start()
+        row = self.rows
+        self.rows += 1
+        graph, values = self._pending if self._pending is not None else (gtsam.NonlinearFactorGraph(), gtsam.Values())
+        self._pending = None
+        first = not self._track
+        init = self._start_point(ranges, learned, predicted) if first or predicted is None else predicted
+        keys = [_key(row * n + k) for k in range(n)]
+        for k in range(n):
+            values.insert(keys[k], np.asarray(init[k], float))
+        # the ranges, gated against the prediction once the geometry holds the track
+        gate = cfg.outlier_gate is not None and self._held >= 20 and predicted is not None
+        if gate:
+            resid = range_residuals(predicted[None], ranges[None], self.anchors, self.scale, self.offset, 1.0)
+            keep = np.abs(resid) <= cfg.outlier_gate
+        else:
+            keep = np.ones(int(heard.sum()), bool)
+        sigma = cfg.sigma_range * (np.ones_like(ranges) if rel_sigma is None else np.asarray(rel_sigma, float))
+        for j, (k, a) in enumerate(np.argwhere(heard)):
+            if not keep[j]:
+                continue
+            base = gtsam.noiseModel.Isotropic.Sigma(1, float(sigma[k, a] / self.scale[a]))
+            noise = base if cfg.loss == "linear" else gtsam.noiseModel.Robust.Create(
+                (gtsam.noiseModel.mEstimator.Huber if cfg.loss == "huber" else gtsam.noiseModel.mEstimator.Cauchy)
+                .Create(cfg.f_scale), base)
+            graph.add(gtsam.RangeFactor3(keys[k], _anchor_key(int(a)),
+                                         float((ranges[k, a] - self.offset[a]) / self.scale[a]), noise))
+        if n == 2 and cfg.lever is not None:
+            graph.add(gtsam.RangeFactor3(keys[0], keys[1], cfg.lever, gtsam.noiseModel.Isotropic.Sigma(1, cfg.sigma_lever)))
+        prev = self._track[-2:]
+        times = [h[1] for h in list(self._history)[-2:]] if prev else []
+        if prev:
+            dt = max(t - times[-1], 1e-3)
+            w = np.sqrt(dt / self.dt_typical) if cfg.motion_dt == "time" else 1.0
+            if cfg.sigma_speed is not None and most < 3:  # (see the module doc)
+                noise = gtsam.noiseModel.Isotropic.Sigma(3, cfg.sigma_speed * dt / w)
+                for k in range(n):
+                    graph.add(gtsam.BetweenFactorPoint3(_key(prev[-1] * n + k), keys[k], np.zeros(3), noise))
+        if len(prev) == 2:
+            dt0, dt1 = max(times[1] - times[0], 1e-3), max(t - times[1], 1e-3)
+            mid = 0.5 * (dt0 + dt1)
+            w = np.sqrt(mid / self.dt_typical) if cfg.motion_dt == "time" else 1.0
+            c = w / (cfg.sigma_acc * mid)
+            eye = np.eye(3)
+            for k in range(n):
+                ks = (_key(prev[0] * n + k), _key(prev[1] * n + k), keys[k])
+                zero = gtsam.Values()  # the linearization point of a linear factor: zero (exact)
+                for kk in ks:
+                    zero.insert(kk, np.zeros(3))
+                jf = gtsam.JacobianFactor(ks[0], c / dt0 * eye, ks[1], -c * (1 / dt0 + 1 / dt1) * eye, ks[2],
+                                          c / dt1 * eye, np.zeros(3), gtsam.noiseModel.Unit.Create(3))
+                graph.add(gtsam.LinearContainerFactor(jf, zero))
+        if cfg.sigma_height is not None and self.ground is not None:
+            z = self.ground(np.asarray(init, float)[:, :2])
+            for k in np.flatnonzero(np.isfinite(z)):
+                jf = gtsam.JacobianFactor(keys[k], np.array([[0.0, 0.0, 1.0 / cfg.sigma_height]]),
+                                          np.array([z[k] / cfg.sigma_height]), gtsam.noiseModel.Unit.Create(1))
+                lin = gtsam.Values()
+                lin.insert(keys[k], np.zeros(3))
+                graph.add(gtsam.LinearContainerFactor(jf, lin))
+        few = cfg.learned_max_anchors is None or most <= cfg.learned_max_anchors
+        if learned is not None and cfg.sigma_learned is not None and few:
+            huber = gtsam.noiseModel.mEstimator.Huber.Create(cfg.learned_f_scale)
+            noise = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Isotropic.Sigma(3, cfg.sigma_learned))
+            for k in range(n):
+                if np.isfinite(learned[k]).all():
+                    graph.add(gtsam.PriorFactorPoint3(keys[k], learned[k], noise))
+        if first:  # a weak prior holds a new track's first row where its factors leave it free
+            noise = gtsam.noiseModel.Isotropic.Sigma(3, 100.0)
+            for k in range(n):
+                graph.add(gtsam.PriorFactorPoint3(keys[k], np.asarray(init[k], float), noise))
+        stamps = {kk: float(t) for kk in keys}
+        stamps.update({_anchor_key(a): float(t) for a in range(len(self.anchors))})  # never marginalized
+        try:
+            self.smoother.update(graph, values, stamps)
+            est = np.stack([self.smoother.calculateEstimatePoint3(kk) for kk in keys])
+        except RuntimeError as exc:  # a marginalization failure: start again from this row
+            log.warning("online GO: smoother update failed at t=%.2f (%s); restarting", t, str(exc).splitlines()[0])
+            self.restarts += 1
+            self._start()
+            self._track = []
+            est = np.asarray(init, float)
+            self._history.append((row, t, est))
+            return est
+        if not np.isfinite(est).all():
+            self.restarts += 1
+            self._start()
+            est = np.asarray(init, float)
+        else:
+            self._track.append(row)
+        self._held = self._held + 1 if most >= 3 else 0
+        self._history.append((row, t, est))
+        return est
+
+    def smoothed(self, lag: int) -> np.ndarray | None:
+        """The current estimate of the row ``lag`` rows back (None if it left the smoother)."""
+        if lag >= len(self._history) or not self._track:
+            return None
+        row = self._history[-1 - lag][0]
+        if row not in self._track:
+            return None
+        try:
+            return np.stack([self.smoother.calculateEstimatePoint3(_key(row * self.n + k)) for k in range(self.n)])
+        except RuntimeError:
+            return None
+
+
+def solve_online(problem, cfg, progress=None) -> np.ndarray:
+    """A whole sequence row by row through :class:`OnlineGO` (T, tags, 3): each row's causal
+    estimate, as a deployed localizer would have given it."""
+    T, n = problem.ranges.shape[:2]
+    dt = np.diff(problem.t)
+    online = OnlineGO(problem.anchors, cfg, n, problem.scale, problem.offset, problem.ground,
+                      float(np.median(dt)) if len(dt) else 0.05)
+    out = np.empty((T, n, 3))
+    every = max(T // 100, 1)
+    for i in range(T):
+        learned = None if problem.learned is None else problem.learned[i]
+        rel = None if problem.rel_sigma is None else problem.rel_sigma[i]
+        out[i] = online.update(float(problem.t[i]), problem.ranges[i], learned, rel)
+        if progress is not None and (i + 1) % every == 0:
+            progress((i + 1) // every, (T + every - 1) // every)
+    if online.restarts:
+        log.info("online GO: %d restart(s) over %d rows", online.restarts, T)
+    return out
