@@ -30,17 +30,50 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
     threadpoolctl.threadpool_limits(1)  # in this process only, not in the processes it starts
 
 
+def resolve_real_data_root(environ=os.environ, cwd: Path | None = None) -> Path:
+    """ULOC_DATA_DIR when set (a relative path taken from ``cwd``, default the current
+    directory), else ../shared/data next to the repository; absolute."""
+    given = environ.get("ULOC_DATA_DIR")
+    root = Path(given).expanduser() if given else REPO.parent / "shared" / "data"
+    return (root if root.is_absolute() else (cwd or Path.cwd()) / root).resolve()
+
+
+#: resolved once, at import, before any test changes the working directory (``_isolate``):
+#: ``ULOC_DATA_DIR=../shared/data nox -s test`` means ../shared/data from where pytest started
+REAL_DATA_ROOT = resolve_real_data_root()
+_GIVEN_DATA_DIR = os.environ.get("ULOC_DATA_DIR")
+if _GIVEN_DATA_DIR:  # and so for the `python -m uloc` processes tests start elsewhere
+    os.environ["ULOC_DATA_DIR"] = str(REAL_DATA_ROOT)
+
+
 def real_data_root() -> Path | None:
-    """ULOC_DATA_DIR when set, else ../shared/data next to the repository; None when absent."""
-    root = Path(os.environ.get("ULOC_DATA_DIR") or REPO.parent / "shared" / "data")
-    return root if (root / "mcd" / "slamprior").is_dir() else None
+    """The real data's root (:data:`REAL_DATA_ROOT`) when it holds the data; None when absent."""
+    return REAL_DATA_ROOT if (REAL_DATA_ROOT / "mcd" / "slamprior").is_dir() else None
+
+
+def in_ci(environ=os.environ) -> bool:
+    """``CI`` set to true (GitHub Actions, GitLab and most CI services set CI=true)."""
+    return environ.get("CI", "").strip().lower() in ("true", "1", "yes")
 
 
 @pytest.fixture
 def real_root() -> Path:
+    return require_real_root()
+
+
+def require_real_root() -> Path:
+    """The real data's root (the ``real_root`` fixture); skipped where it is absent, except in CI
+    (``CI=true``), where an absent root fails the test: CI has the data, so a skip there would
+    hide a broken path."""
     root = real_data_root()
     if root is None:
-        pytest.skip("real data absent: set ULOC_DATA_DIR or place it at ../shared/data")
+        where = f"{REAL_DATA_ROOT} (ULOC_DATA_DIR={_GIVEN_DATA_DIR!r} where pytest started)" \
+            if _GIVEN_DATA_DIR else f"{REAL_DATA_ROOT} (../shared/data from the repository)"
+        if in_ci():
+            pytest.fail(f"real data absent with CI=true: no mcd/slamprior under {where}; CI must have the "
+                        "data there or point ULOC_DATA_DIR at it", pytrace=False)
+        pytest.skip(f"real data absent: no mcd/slamprior under {where}; set ULOC_DATA_DIR or place it at "
+                    "../shared/data")
     return root
 
 

@@ -218,14 +218,48 @@ def test_unpickled_block_loads_the_kernel(monkeypatch):
     assert block.scan_name == "kernel" and kernel.available()
 
 
+def no_cxx_compiler(exc: BaseException | None) -> bool:
+    """Whether ``exc`` (or an exception it was raised from) says inductor found no C++ compiler."""
+    from torch._inductor.exc import InvalidCxxCompiler
+
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        if isinstance(exc, InvalidCxxCompiler) or "InvalidCxxCompiler" in str(exc) \
+                or "No working C++ compiler" in str(exc):
+            return True
+        exc = exc.__cause__ or exc.__context__
+    return False
+
+
 @pytest.mark.slow
-def test_compiled_scan_matches_reference():
-    """torch.compile'd kernels (CPU inductor): same numbers as the reference in float32."""
+def test_compiled_scan_matches_reference(monkeypatch):
+    """torch.compile'd kernels (CPU inductor): same numbers as the reference in float32. A
+    compile error fails the test (the scan's own fallback to eager, with a warning, would hide
+    it); only a machine without a C++ compiler skips, saying so."""
+    from torch._inductor.cpp_builder import get_cpp_compiler
+    from torch._inductor.exc import InvalidCxxCompiler
+
+    try:
+        get_cpp_compiler()
+    except InvalidCxxCompiler as exc:
+        pytest.skip(f"no C++ compiler for torch.compile's CPU backend (inductor): {exc}")
+
+    def compile_failed(exc):  # instead of the fallback: the error itself
+        raise exc
+
+    monkeypatch.setattr(S, "_compile_failed", compile_failed)
+    monkeypatch.setattr(S, "_COMPILE_OK", True)  # as in a fresh process, whatever ran before
+    monkeypatch.setattr(S, "_COMPILED", {})
     inputs = scan_inputs(3, 20, dim=16, n=4, seed=7, dtype=torch.float32)
     y_ref, g_ref = values_and_grads(selective_scan_ref, inputs)
-    y, g = values_and_grads(selective_scan, inputs, backend="compiled")
-    if not S._COMPILE_OK:
-        pytest.skip("torch.compile unavailable on this machine (the eager fallback ran)")
+    try:
+        y, g = values_and_grads(selective_scan, inputs, backend="compiled")
+    except Exception as exc:
+        if no_cxx_compiler(exc):
+            pytest.skip(f"no C++ compiler for torch.compile's CPU backend (inductor): {exc}")
+        raise
+    assert S._COMPILE_OK and {"forward", "backward"} <= set(S._COMPILED)  # the compiled kernels ran
     torch.testing.assert_close(y, y_ref, rtol=1e-5, atol=1e-5)
     for key in inputs:
         torch.testing.assert_close(g[key], g_ref[key], rtol=1e-4, atol=1e-4, msg=f"grad {key}")
