@@ -250,8 +250,8 @@ def test_learned_prior_fills_a_few_anchor_stretch_and_yields_to_the_ranges():
     part = slice(200, 450)  # 100 steps before the stretch, 150 in it
     none = graph_optimize(t[part], few[part], anchors, init[part], cfg=cfg, learned=np.full_like(pos[part], np.nan))
     np.testing.assert_allclose(none, graph_optimize(t[part], few[part], anchors, init[part]), atol=0.1)
-    with pytest.raises(ValueError, match="learned"):
-        graph_optimize(t, few, anchors, init, cfg=cfg)
+    with pytest.raises(ValueError, match="learned"):  # learned positions without their sigma
+        graph_optimize(t, few, anchors, init, cfg=GOConfig.plain(), learned=pos)
     with pytest.raises(ValueError, match="learned"):
         graph_optimize(t, few, anchors, init, cfg=cfg, learned=pos[:10])
 
@@ -659,7 +659,7 @@ def test_a_failed_worker_pool_falls_back_to_this_process(monkeypatch, caplog):
             raise BrokenProcessPool("worker died")
 
     _, anchors, t, pos, ranges = simulate(rows=60, seed=2)
-    jobs = {name: (("multilateration", t, ranges, anchors, None, None, None, name), {}) for name in ("a", "b")}
+    jobs = {name: est.Job("multilateration", GOProblem(t, ranges, anchors), None, name) for name in ("a", "b")}
     want = est.estimate_all(jobs, 1)
     monkeypatch.setattr(est, "ProcessPoolExecutor", DeadPool)
     with caplog.at_level("WARNING", logger="uloc"):

@@ -237,3 +237,15 @@ def test_seed_sweep_compares_the_gaussian_head_with_the_seed_ensemble(tmp_path):
     assert "Gaussian head, mean over seeds" in md and "seed ensemble: spread of the seeds" in md
     assert "seed ensemble: mixture" in md
     assert (tmp_path / "sweep" / "reliability_gru_slamprior_both.png").is_file()
+
+
+def test_predict_positions_is_in_evaluation_mode_whatever_the_module_mode():
+    """A module left in training mode (as fit leaves it) predicts as in evaluation mode: the
+    BiGRU's BatchNorm uses its running statistics, and the module's mode is kept."""
+    m = _module(GRU)
+    x = _rows(m, 12).reshape(2, 6, -1)
+    want, _ = m.predict_positions(x)
+    m.train()
+    got, _ = m.predict_positions(x)
+    assert m.training and m.net.training
+    torch.testing.assert_close(got, want)

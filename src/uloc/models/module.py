@@ -138,8 +138,14 @@ class UWBLocalizer(L.LightningModule):
     @torch.no_grad()
     def predict_positions(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Unscaled inputs (B, S, input_dim) -> positions (B, S, output_dim) in metres and the
-        predicted standard deviations (or None)."""
-        return self.unscale_output(self.net(self.scale_x(x)))
+        predicted standard deviations (or None), in evaluation mode (BatchNorm's running
+        statistics, no dropout) whatever mode the module is in; the mode is restored after."""
+        training = self.net.training
+        self.net.eval()
+        try:
+            return self.unscale_output(self.net(self.scale_x(x)))
+        finally:
+            self.net.train(training)
 
     def augmented(self, x: torch.Tensor) -> torch.Tensor:
         """A training batch (scaled) with ``augment`` applied to its ranges in metres."""

@@ -7,7 +7,7 @@ n_test: 2
 train_rows: 1200
 test_rows: 600
 sim_seed: 0
-sim: {}                   # SimConfig fields, e.g. {noise_std: 0.2, max_range: 50}
+sim: {}                   # SimConfig fields, e.g. +data.sim.noise_std=0.2 +data.sim.max_range=50
 label_source: slamprior
 tags: both
 features: ranges
