@@ -55,3 +55,16 @@ def replace_cfg(**kw):
     from dataclasses import replace
 
     return replace(CFG, **kw)
+
+
+def test_a_track_starts_on_one_anchor_without_a_restart():
+    """Rows with one anchor and no learner: both tags start at one point (no multilateration),
+    the second is moved by the lever so the lever factor has a direction; no update fails."""
+    _, anchors, t, pos, ranges = simulate(rows=200, seed=6)
+    one = ranges.copy()
+    heard = (ranges > 0).any(1).sum(0)
+    one[:30, :, np.argsort(heard)[:-1]] = 0.0
+    online = OnlineGO(anchors, CFG, 2)
+    est = np.stack([online.update(t[i], one[i]) for i in range(len(t))])
+    assert online.restarts == 0 and np.isfinite(est).all()
+    assert rmse_mid(est[120:], pos[120:]) < 0.5

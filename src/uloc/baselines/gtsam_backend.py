@@ -55,6 +55,16 @@ def _robust(base, loss: str, k: float):
     return base
 
 
+def apart(P: np.ndarray, lever: float | None) -> np.ndarray:
+    """Tag positions (..., tags, 3) with the second tag moved ``lever`` m along x wherever the two
+    coincide: a range factor between coinciding points has no direction (its Jacobian is 0/0)."""
+    P = np.array(P, float)
+    if P.shape[-2] == 2:
+        same = np.linalg.norm(P[..., 0, :] - P[..., 1, :], axis=-1) < 1e-6
+        P[same, 1, 0] += lever or 0.8
+    return P
+
+
 class _Graph:
     """The factors of one window that stay the same in every round (motion, lever, stitch,
     learned prior, anchors), built once; :meth:`round_graph` adds the ranges and the map priors
@@ -157,7 +167,7 @@ class _Graph:
 
     def values(self, P: np.ndarray) -> gtsam.Values:
         values = gtsam.Values()
-        flat = P.reshape(-1, 3)
+        flat = apart(P, self.cfg.lever).reshape(-1, 3)
         for i in range(len(flat)):
             values.insert(_key(i), np.asarray(flat[i], float))
         for a, anchor in enumerate(self.w.anchors):

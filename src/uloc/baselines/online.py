@@ -34,6 +34,7 @@ import numpy as np
 
 from uloc.baselines.factors import range_residuals
 from uloc.baselines.geometry import multilaterate
+from uloc.baselines.gtsam_backend import apart
 
 log = logging.getLogger("uloc")
 
@@ -101,7 +102,8 @@ class OnlineGO:
 
     def _start_point(self, ranges, learned, predicted) -> np.ndarray:
         """A new track's first positions: multilateration with >= 3 anchors, else the learner's,
-        else the prediction, else the anchors' centroid."""
+        else the prediction, else the anchors' centroid in xy at the prior map's height there (or
+        z = 0, multilateration's start: anchors at similar heights leave z's sign to the start)."""
         out = np.empty((self.n, 3))
         for k in range(self.n):
             p, ok = multilaterate(ranges[None, k], self.anchors, self.scale, self.offset)
@@ -112,7 +114,9 @@ class OnlineGO:
             elif predicted is not None:
                 out[k] = predicted[k]
             else:
-                out[k] = self.anchors.mean(axis=0)
+                xy = self.anchors[:, :2].mean(axis=0)
+                z = self.ground(xy[None])[0] if self.ground is not None else np.nan
+                out[k] = [xy[0], xy[1], z if np.isfinite(z) else 0.0]
         return out
 
     def _learned_ok(self, learned) -> np.ndarray | None:
@@ -138,16 +142,18 @@ class OnlineGO:
         learned = self._learned_ok(learned)
         predicted = self._predict(t)
         last_t = self._history[-1][1] if self._history else None
-        self._since_heard = 0.0 if most > 0 else self._since_heard + (0.0 if last_t is None else t - last_t)
-        if self._track and self._since_heard > cfg.online_reset:  # lost: start again when anchors return
-            self.restarts += 1
+        silent = self._since_heard + (0.0 if last_t is None else t - last_t)  # s since a range was heard
+        if most > 0 and self._track and silent > cfg.online_reset:  # anchors back after a long outage:
+            self.restarts += 1                                           # a new track from this row
             self._start()
+        self._since_heard = 0.0 if most > 0 else silent
         row = self.rows
         self.rows += 1
         graph, values = self._pending if self._pending is not None else (gtsam.NonlinearFactorGraph(), gtsam.Values())
         self._pending = None
         first = not self._track
         init = self._start_point(ranges, learned, predicted) if first or predicted is None else predicted
+        init = apart(init, cfg.lever)
         keys = [_key(row * n + k) for k in range(n)]
         for k in range(n):
             values.insert(keys[k], np.asarray(init[k], float))
@@ -209,7 +215,7 @@ class OnlineGO:
                 if np.isfinite(learned[k]).all():
                     graph.add(gtsam.PriorFactorPoint3(keys[k], learned[k], noise))
         if first:  # a weak prior holds a new track's first row where its factors leave it free
-            noise = gtsam.noiseModel.Isotropic.Sigma(3, 100.0)
+            noise = gtsam.noiseModel.Isotropic.Sigma(3, 10.0)
             for k in range(n):
                 graph.add(gtsam.PriorFactorPoint3(keys[k], np.asarray(init[k], float), noise))
         stamps = {kk: float(t) for kk in keys}
@@ -218,7 +224,8 @@ class OnlineGO:
             self.smoother.update(graph, values, stamps)
             est = np.stack([self.smoother.calculateEstimatePoint3(kk) for kk in keys])
         except RuntimeError as exc:  # a marginalization failure: start again from this row
-            log.warning("online GO: smoother update failed at t=%.2f (%s); restarting", t, str(exc).splitlines()[0])
+            log.warning("online GO: smoother update failed at t=%.2f (%s); restarting", t,
+                        " ".join(str(exc).split())[:160])
             self.restarts += 1
             self._start()
             self._track = []
