@@ -52,6 +52,8 @@ GROUPS = {
     "prior_time": (["results/2026-12-1?/mcd_go_power_prior_time_seed*.json"], None),
     "prior_time_stitch": (["results/2026-12-14/mcd_go_power_prior_time_stitch_seed*.json"], None),
     "best": (["results/2026-12-14/mcd_go_power_place_prior_time_stitch_seed*.json"], None),
+    "run_best": (["results/2026-12-20/mcd_best_seed*.json"], None),
+    "run_go": (["results/2026-12-20/recipe_go_seed*.json"], None),
     "ronet_cosine150": (["results/2026-12-14/ronet_mamba_cosine150_seed*.json"], None),
     "ronet_cosine60": (["results/2026-12-14/ronet_mamba_cosine60_seed*.json"], None),
     "ronet_bilstm_cosine30": (["results/2026-12-14/ronet_bilstm_cosine30_seed*.json"], None),
@@ -155,9 +157,9 @@ def mcd_headline() -> str:
 
 
 def mcd_best_print() -> str:
-    """What ``python -m uloc run recipe=mcd_best`` prints at its end (the per-sequence table of
-    ``uloc.tasks.run._print_summary``), with seed 0's committed numbers."""
-    best = group("best")
+    """What ``python -m uloc run recipe=mcd_best`` (seed 0) printed at its end (the per-sequence
+    table of ``uloc.tasks.run._print_summary``), from that run's result file."""
+    best = group("run_best")
     lines = [f"{'sequence':<16} {'RMSE m':>9} {'paper ULOC':>12}"]
     for seq in MCD:
         lines.append(f"{seq:<16} {best.per_seed[0][f'test/rmse/{seq}']:>9.2f} {PAPER_MCD['ULOC'][seq]:>12.2f}")
@@ -172,6 +174,25 @@ def mcd_best_range() -> str:
                          for s in best.seeds)
     return (f"Over {seeds_name('best')} of the committed files: **{ours} m** against the paper's "
             f"ULOC {paper} m ({per_seed}).")
+
+
+def mcd_run_seeds() -> str:
+    """The ``run`` result files: recipe=mcd_best per seed against the same seed of the two-step
+    files, and recipe=go (the geometry alone)."""
+    run, old, go = group("run_best"), group("best"), group("run_go")
+    head = (["sequence"] + [f"`run recipe=mcd_best`, seed {s}" for s in run.seeds]
+            + [f"two-step files, seed {s}" for s in run.seeds] + [f"`run recipe=go`, {seeds_name('run_go')}",
+                                                                 "paper ULOC"])
+    rows = []
+    for seq in MCD:
+        key = f"test/rmse/{seq}"
+        rows.append([seq] + [run.seed(s, key) for s in run.seeds] + [old.seed(s, key) for s in run.seeds]
+                    + [go.cell(key), f"{PAPER_MCD['ULOC'][seq]:.2f}"])
+    rows.append(["frame G, overall"] + [run.seed(s, "test/rmse_G") for s in run.seeds]
+                + [old.seed(s, "test/rmse_G") for s in run.seeds] + [go.cell("test/rmse_G"), "–"])
+    rows.append(["uncovered day_10 / night_04"] + [run.uncovered(s) for s in run.seeds]
+                + [old.uncovered(s) for s in run.seeds] + [go.uncovered(), "–"])
+    return table(head, rows)
 
 
 def ronet_headline() -> str:
@@ -258,7 +279,8 @@ def ronet() -> str:
 BLOCKS = {
     "README.md": {"mcd-headline": mcd_headline, "mcd-best-print": mcd_best_print,
                   "mcd-best-range": mcd_best_range, "ronet-headline": ronet_headline},
-    "docs/results.md": {"mcd-main": mcd_main, "mcd-best-seeds": mcd_best_seeds, "mcd-steps": mcd_steps,
+    "docs/results.md": {"mcd-main": mcd_main, "mcd-best-seeds": mcd_best_seeds, "mcd-run": mcd_run_seeds,
+                        "mcd-steps": mcd_steps,
                         "ronet": ronet},
 }
 

@@ -125,9 +125,13 @@ class OnlineGO:
             return None
         learned = np.asarray(learned, float)
         self._learned.append(learned)
-        if self.cfg.learned_jump is None or len(self._learned) < 3:
+        if self.cfg.learned_jump is None or len(self._learned) < 3 or not np.isfinite(learned).any():
             return learned
-        median = np.nanmedian(np.stack(self._learned), axis=0)
+        past = np.stack(self._learned)
+        known = np.isfinite(past).all(axis=-1)  # (rows, tags)
+        if not known.all(axis=1).any():
+            return learned
+        median = np.nanmedian(np.where(known[..., None], past, np.nan)[known.all(axis=1)], axis=0)
         out = learned.copy()
         with np.errstate(invalid="ignore"):
             out[np.linalg.norm(learned - median, axis=-1) > self.cfg.learned_jump] = np.nan
