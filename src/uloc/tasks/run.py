@@ -22,6 +22,7 @@ instead of fitting it.
 
 from __future__ import annotations
 
+import importlib
 import json
 import logging
 import shlex
@@ -258,8 +259,6 @@ def run(cfg: DictConfig) -> tuple[dict[str, float], dict]:
                                    "command": _stage_command(task, overrides)}
             _write_stage_config(folder, stage_cfg, overrides)
             module, func = STAGE_TASKS[task]
-            import importlib
-
             print(f"\n[uloc] recipe {name}, stage {stage}: {task} ({folder})", flush=True)
             started = time.perf_counter()
             getattr(importlib.import_module(module), func)(stage_cfg)
