@@ -10,9 +10,11 @@ import types
 import typing
 
 import numpy as np
-from torch import nn
 
 from uloc.errors import ULocError
+
+if typing.TYPE_CHECKING:
+    from torch import nn
 
 #: module prefixes a checkpoint's network ``_target_`` may name; extend with
 #: ULOC_TRUSTED_TARGETS="pkg1.,pkg2." for your own model packages.
@@ -30,6 +32,10 @@ def build_network(cfg: dict, **dims) -> nn.Module:
     Only classes under a trusted prefix that are ``nn.Module`` subclasses are built, so a
     config stored in a checkpoint cannot make loading call an arbitrary function.
     """
+    from torch import (
+        nn,  # here, so that torch-free callers (GO's workers) import this module without it
+    )
+
     cfg = dict(cfg)
     target = cfg.pop("_target_", None)
     if not isinstance(target, str) or not target.startswith(trusted_prefixes()):
@@ -90,12 +96,13 @@ def check_option_types(target, options: dict, prefix: str) -> None:
             raise ULocError(f"{prefix}.{key}={value!r}: expected {names}, got {type(value).__name__}")
 
 
-def positive(value, key: str, what: str, optional: bool = False) -> float | None:
+def positive(value, key: str, what: str, optional: bool = False, error: type[ULocError] = ULocError) -> float | None:
     """``value`` as a finite real number > 0 (Python's or numpy's ints and floats, not a bool),
-    or a one-line ``<key>=<value>: <what>`` error; None passes through when ``optional``."""
+    or a one-line ``<key>=<value>: <what>`` error (of type ``error``); None passes through when
+    ``optional``."""
     if value is None and optional:
         return None
     real = isinstance(value, numbers.Real) and not isinstance(value, bool | np.bool_)
     if not (real and math.isfinite(value) and value > 0):
-        raise ULocError(f"{key}={value}: {what}")
+        raise error(f"{key}={value}: {what}")
     return float(value)

@@ -16,8 +16,6 @@ loss's threshold ``f_scale`` is in units of sigma.
 
 from __future__ import annotations
 
-import math
-import numbers
 from dataclasses import dataclass, field, replace
 from importlib import resources
 
@@ -28,6 +26,7 @@ from scipy.optimize import least_squares
 
 from uloc.baselines.factors import BUILT_IN, Factor, range_residuals, robust_weights  # noqa: F401 (re-exported)
 from uloc.errors import OptionError
+from uloc.utils import positive
 
 #: GOConfig's defaults: the ``go`` node of the packaged baseline config
 _DEFAULTS = yaml.safe_load((resources.files("uloc") / "configs" / "baseline.yaml").read_text())["go"]
@@ -174,12 +173,8 @@ class GOConfig:
             raise OptionError(f"go.{name}={getattr(self, name)}: {what}")
 
         def real(name, optional=False, what="a number > 0"):
-            value = getattr(self, name)
-            if value is None and optional:
-                return
-            if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value) \
-                    or value <= 0:
-                bad(name, what + (", or null" if optional else ""))
+            positive(getattr(self, name), f"go.{name}", what + (", or null" if optional else ""), optional,
+                     error=OptionError)
 
         def count(name, least, what, optional=False):
             value = getattr(self, name)
@@ -233,7 +228,9 @@ class GOConfig:
 
     def extra_priors(self) -> list[tuple[type, dict]]:
         """``priors`` as (factor class, its options), in the order given."""
-        import hydra
+        if not self.priors:
+            return []
+        import hydra  # only to resolve a named class: GO's workers otherwise never import it
 
         out = []
         for name, spec in self.priors.items():

@@ -39,20 +39,46 @@ def available() -> bool:
     return gtsam is not None
 
 
-def _key(i: int) -> int:
+def key(i: int) -> int:
+    """The key of tag position ``i`` (step * tags + tag)."""
     return gtsam.symbol("x", i)
 
 
-def _anchor_key(a: int) -> int:
+def anchor_key(a: int) -> int:
     return gtsam.symbol("a", a)
 
 
-def _robust(base, loss: str, k: float):
+def robust(base, loss: str, k: float):
+    """``base`` with the range factors' m-estimator (``go.loss``: huber | cauchy, threshold ``k``
+    sigmas; linear: ``base`` itself)."""
     if loss == "huber":
         return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(k), base)
     if loss == "cauchy":
         return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(k), base)
     return base
+
+
+def linear(jf, zero: gtsam.Values):
+    """A linear residual as a nonlinear factor: ``jf`` in a ``LinearContainerFactor`` linearized at
+    ``zero`` (zeros for its keys), which is exact for a residual linear in the positions."""
+    return gtsam.LinearContainerFactor(jf, zero)
+
+
+def constant_velocity(keys3, dt0: float, dt1: float, weight: float, sigma_acc: float, zero: gtsam.Values):
+    """The constant-velocity prior over three consecutive positions of one tag (the steps dt0 and
+    dt1 apart), whitened: the second difference over the mean step, times ``weight / sigma_acc``."""
+    c = weight / (sigma_acc * 0.5 * (dt0 + dt1))
+    eye = np.eye(3)
+    jf = gtsam.JacobianFactor(keys3[0], c / dt0 * eye, keys3[1], -c * (1 / dt0 + 1 / dt1) * eye, keys3[2],
+                              c / dt1 * eye, np.zeros(3), gtsam.noiseModel.Unit.Create(3))
+    return linear(jf, zero)
+
+
+def height(k: int, z: float, sigma: float, zero: gtsam.Values):
+    """A tag's z tied to the prior map's ground height ``z`` (``sigma`` m)."""
+    jf = gtsam.JacobianFactor(k, np.array([[0.0, 0.0, 1.0 / sigma]]), np.array([z / sigma]),
+                              gtsam.noiseModel.Unit.Create(1))
+    return linear(jf, zero)
 
 
 def apart(P: np.ndarray, lever: float | None) -> np.ndarray:
@@ -78,37 +104,31 @@ class _Graph:
         static = gtsam.NonlinearFactorGraph()
         zero = gtsam.Values()
         for i in range(T * n):
-            zero.insert(_key(i), np.zeros(3))
+            zero.insert(key(i), np.zeros(3))
         self.zero = zero
         for a, anchor in enumerate(window.anchors):
-            static.add(gtsam.NonlinearEqualityPoint3(_anchor_key(a), np.asarray(anchor, float)))
-        unit3 = gtsam.noiseModel.Unit.Create(3)
-        eye = np.eye(3)
+            static.add(gtsam.NonlinearEqualityPoint3(anchor_key(a), np.asarray(anchor, float)))
         if n == 2 and cfg.lever is not None:
             lever = gtsam.noiseModel.Isotropic.Sigma(1, cfg.sigma_lever)
             for t in range(T):
-                static.add(gtsam.RangeFactor3(_key(self.keys[t, 0]), _key(self.keys[t, 1]), cfg.lever, lever))
+                static.add(gtsam.RangeFactor3(key(self.keys[t, 0]), key(self.keys[t, 1]), cfg.lever, lever))
         dt = window.dt
         if cfg.sigma_speed is not None and T >= 2:
             for t in range(T - 1):
                 noise = gtsam.noiseModel.Isotropic.Sigma(3, cfg.sigma_speed * dt[t] / window.w_speed[t])
                 for k in range(n):
-                    static.add(gtsam.BetweenFactorPoint3(_key(self.keys[t, k]), _key(self.keys[t + 1, k]),
+                    static.add(gtsam.BetweenFactorPoint3(key(self.keys[t, k]), key(self.keys[t + 1, k]),
                                                          np.zeros(3), noise))
-        if T >= 3:  # the constant-velocity prior's second differences, whitened
-            mid = 0.5 * (dt[:-1] + dt[1:])
+        if T >= 3:  # the constant-velocity prior's second differences
             for t in range(T - 2):
-                c = window.w_acc[t] / (cfg.sigma_acc * mid[t])
-                blocks = (c / dt[t] * eye, -c * (1 / dt[t] + 1 / dt[t + 1]) * eye, c / dt[t + 1] * eye)
                 for k in range(n):
-                    jf = gtsam.JacobianFactor(_key(self.keys[t, k]), blocks[0], _key(self.keys[t + 1, k]), blocks[1],
-                                              _key(self.keys[t + 2, k]), blocks[2], np.zeros(3), unit3)
-                    static.add(gtsam.LinearContainerFactor(jf, zero))
+                    keys3 = [key(self.keys[t + j, k]) for j in range(3)]
+                    static.add(constant_velocity(keys3, dt[t], dt[t + 1], window.w_acc[t], cfg.sigma_acc, zero))
         if window.stitch is not None:
             noise = gtsam.noiseModel.Isotropic.Sigma(3, cfg.sigma_stitch)
             for t in range(len(window.stitch)):
                 for k in range(n):
-                    static.add(gtsam.PriorFactorPoint3(_key(self.keys[t, k]), np.asarray(window.stitch[t, k]), noise))
+                    static.add(gtsam.PriorFactorPoint3(key(self.keys[t, k]), np.asarray(window.stitch[t, k]), noise))
         if window.learned is not None and cfg.sigma_learned is not None:
             on = np.ones(T, bool) if cfg.learned_max_anchors is None else few_anchors(window.ranges,
                                                                                       cfg.learned_max_anchors)
@@ -120,7 +140,7 @@ class _Graph:
                     p = window.learned[t, k]
                     if np.isfinite(p).all():
                         noise = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Isotropic.Sigma(3, sigma[t, k]))
-                        static.add(gtsam.PriorFactorPoint3(_key(self.keys[t, k]), np.asarray(p, float), noise))
+                        static.add(gtsam.PriorFactorPoint3(key(self.keys[t, k]), np.asarray(p, float), noise))
         self.static = static
         # the ranges: (step, tag, anchor) of each heard one, its measurement and sigma
         heard = np.argwhere(window.ranges > 0)
@@ -133,8 +153,8 @@ class _Graph:
     def _ranges(self, keep: np.ndarray) -> gtsam.NonlinearFactorGraph:
         cfg, graph = self.cfg, gtsam.NonlinearFactorGraph()
         for (t, k, a), z, s in zip(self.heard[keep], self.measured[keep], self.sigma[keep], strict=True):
-            noise = _robust(gtsam.noiseModel.Isotropic.Sigma(1, float(s)), cfg.loss, cfg.f_scale)
-            graph.add(gtsam.RangeFactor3(_key(self.keys[t, k]), _anchor_key(int(a)), float(z), noise))
+            noise = robust(gtsam.noiseModel.Isotropic.Sigma(1, float(s)), cfg.loss, cfg.f_scale)
+            graph.add(gtsam.RangeFactor3(key(self.keys[t, k]), anchor_key(int(a)), float(z), noise))
         return graph
 
     def round_graph(self, P: np.ndarray, gate: bool) -> gtsam.NonlinearFactorGraph:
@@ -150,32 +170,30 @@ class _Graph:
         one = gtsam.noiseModel.Unit.Create(1)
         if cfg.sigma_height is not None:
             z_ground = w.ground(P[..., :2].reshape(-1, 2)).reshape(self.T, self.n)
-            row = np.array([[0.0, 0.0, 1.0 / cfg.sigma_height]])
             for t, k in np.argwhere(np.isfinite(z_ground)):
-                jf = gtsam.JacobianFactor(_key(self.keys[t, k]), row, np.array([z_ground[t, k] / cfg.sigma_height]), one)
-                graph.add(gtsam.LinearContainerFactor(jf, self.zero))
+                graph.add(height(key(self.keys[t, k]), z_ground[t, k], cfg.sigma_height, self.zero))
         if cfg.sigma_road is not None:
             on = np.ones(self.T, bool) if cfg.road_max_anchors is None else few_anchors(w.ranges, cfg.road_max_anchors)
             q, n = w.ground.road(P[..., :2].reshape(-1, 2), cfg.road_near)
             q, n = q.reshape(self.T, self.n, 2), n.reshape(self.T, self.n, 2)
             for t, k in np.argwhere(on[:, None] & np.isfinite(n).all(axis=-1)):
                 row = np.array([[n[t, k, 0], n[t, k, 1], 0.0]]) / cfg.sigma_road
-                jf = gtsam.JacobianFactor(_key(self.keys[t, k]), row, np.array([float(n[t, k] @ q[t, k]) / cfg.sigma_road]),
+                jf = gtsam.JacobianFactor(key(self.keys[t, k]), row, np.array([float(n[t, k] @ q[t, k]) / cfg.sigma_road]),
                                           one)
-                graph.add(gtsam.LinearContainerFactor(jf, self.zero))
+                graph.add(linear(jf, self.zero))
         return graph
 
     def values(self, P: np.ndarray) -> gtsam.Values:
         values = gtsam.Values()
         flat = apart(P, self.cfg.lever).reshape(-1, 3)
         for i in range(len(flat)):
-            values.insert(_key(i), np.asarray(flat[i], float))
+            values.insert(key(i), np.asarray(flat[i], float))
         for a, anchor in enumerate(self.w.anchors):
-            values.insert(_anchor_key(a), np.asarray(anchor, float))
+            values.insert(anchor_key(a), np.asarray(anchor, float))
         return values
 
     def positions(self, values: gtsam.Values) -> np.ndarray:
-        return np.stack([values.atPoint3(_key(i)) for i in range(self.T * self.n)]).reshape(self.T, self.n, 3)
+        return np.stack([values.atPoint3(key(i)) for i in range(self.T * self.n)]).reshape(self.T, self.n, 3)
 
 
 def solve_window(window, x0: np.ndarray, cfg, priors=()) -> np.ndarray:

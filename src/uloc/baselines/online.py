@@ -34,7 +34,7 @@ import numpy as np
 
 from uloc.baselines.factors import range_residuals
 from uloc.baselines.geometry import multilaterate
-from uloc.baselines.gtsam_backend import apart
+from uloc.baselines.gtsam_backend import anchor_key, apart, constant_velocity, height, key, robust
 
 log = logging.getLogger("uloc")
 
@@ -44,12 +44,12 @@ except ImportError:  # pragma: no cover
     gtsam = None
 
 
-def _key(i: int) -> int:
-    return gtsam.symbol("x", i)
-
-
-def _anchor_key(a: int) -> int:
-    return gtsam.symbol("a", a)
+def _zeros(keys) -> gtsam.Values:
+    """The linearization point of a linear factor on ``keys``: zeros (exact for it)."""
+    values = gtsam.Values()
+    for k in keys:
+        values.insert(k, np.zeros(3))
+    return values
 
 
 class OnlineGO:
@@ -81,8 +81,8 @@ class OnlineGO:
         self.smoother = gtsam.IncrementalFixedLagSmoother(float(self.cfg.online_lag), params)
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         for a, p in enumerate(self.anchors):
-            graph.add(gtsam.NonlinearEqualityPoint3(_anchor_key(a), p))
-            values.insert(_anchor_key(a), p)
+            graph.add(gtsam.NonlinearEqualityPoint3(anchor_key(a), p))
+            values.insert(anchor_key(a), p)
         self._pending = (graph, values)
         self._track: list[int] = []  # the rows (key bases) in the current smoother, oldest first
         self._held = 0  # rows in a row with the track held by geometry (>= 3 anchors)
@@ -158,7 +158,7 @@ class OnlineGO:
         first = not self._track
         init = self._start_point(ranges, learned, predicted) if first or predicted is None else predicted
         init = apart(init, cfg.lever)
-        keys = [_key(row * n + k) for k in range(n)]
+        keys = [key(row * n + k) for k in range(n)]
         for k in range(n):
             values.insert(keys[k], np.asarray(init[k], float))
         # the ranges, gated against the prediction once the geometry holds the track
@@ -172,11 +172,9 @@ class OnlineGO:
         for j, (k, a) in enumerate(np.argwhere(heard)):
             if not keep[j]:
                 continue
-            base = gtsam.noiseModel.Isotropic.Sigma(1, float(sigma[k, a] / self.scale[a]))
-            noise = base if cfg.loss == "linear" else gtsam.noiseModel.Robust.Create(
-                (gtsam.noiseModel.mEstimator.Huber if cfg.loss == "huber" else gtsam.noiseModel.mEstimator.Cauchy)
-                .Create(cfg.f_scale), base)
-            graph.add(gtsam.RangeFactor3(keys[k], _anchor_key(int(a)),
+            noise = robust(gtsam.noiseModel.Isotropic.Sigma(1, float(sigma[k, a] / self.scale[a])), cfg.loss,
+                           cfg.f_scale)
+            graph.add(gtsam.RangeFactor3(keys[k], anchor_key(int(a)),
                                          float((ranges[k, a] - self.offset[a]) / self.scale[a]), noise))
         if n == 2 and cfg.lever is not None:
             graph.add(gtsam.RangeFactor3(keys[0], keys[1], cfg.lever, gtsam.noiseModel.Isotropic.Sigma(1, cfg.sigma_lever)))
@@ -188,29 +186,17 @@ class OnlineGO:
             if cfg.sigma_speed is not None and most < 3:  # (see the module doc)
                 noise = gtsam.noiseModel.Isotropic.Sigma(3, cfg.sigma_speed * dt / w)
                 for k in range(n):
-                    graph.add(gtsam.BetweenFactorPoint3(_key(prev[-1] * n + k), keys[k], np.zeros(3), noise))
+                    graph.add(gtsam.BetweenFactorPoint3(key(prev[-1] * n + k), keys[k], np.zeros(3), noise))
         if len(prev) == 2:
             dt0, dt1 = max(times[1] - times[0], 1e-3), max(t - times[1], 1e-3)
-            mid = 0.5 * (dt0 + dt1)
-            w = np.sqrt(mid / self.dt_typical) if cfg.motion_dt == "time" else 1.0
-            c = w / (cfg.sigma_acc * mid)
-            eye = np.eye(3)
+            w = np.sqrt(0.5 * (dt0 + dt1) / self.dt_typical) if cfg.motion_dt == "time" else 1.0
             for k in range(n):
-                ks = (_key(prev[0] * n + k), _key(prev[1] * n + k), keys[k])
-                zero = gtsam.Values()  # the linearization point of a linear factor: zero (exact)
-                for kk in ks:
-                    zero.insert(kk, np.zeros(3))
-                jf = gtsam.JacobianFactor(ks[0], c / dt0 * eye, ks[1], -c * (1 / dt0 + 1 / dt1) * eye, ks[2],
-                                          c / dt1 * eye, np.zeros(3), gtsam.noiseModel.Unit.Create(3))
-                graph.add(gtsam.LinearContainerFactor(jf, zero))
+                ks = (key(prev[0] * n + k), key(prev[1] * n + k), keys[k])
+                graph.add(constant_velocity(ks, dt0, dt1, w, cfg.sigma_acc, _zeros(ks)))
         if cfg.sigma_height is not None and self.ground is not None:
             z = self.ground(np.asarray(init, float)[:, :2])
             for k in np.flatnonzero(np.isfinite(z)):
-                jf = gtsam.JacobianFactor(keys[k], np.array([[0.0, 0.0, 1.0 / cfg.sigma_height]]),
-                                          np.array([z[k] / cfg.sigma_height]), gtsam.noiseModel.Unit.Create(1))
-                lin = gtsam.Values()
-                lin.insert(keys[k], np.zeros(3))
-                graph.add(gtsam.LinearContainerFactor(jf, lin))
+                graph.add(height(keys[k], z[k], cfg.sigma_height, _zeros([keys[k]])))
         few = cfg.learned_max_anchors is None or most <= cfg.learned_max_anchors
         if learned is not None and cfg.sigma_learned is not None and few:
             huber = gtsam.noiseModel.mEstimator.Huber.Create(cfg.learned_f_scale)
@@ -223,7 +209,7 @@ class OnlineGO:
             for k in range(n):
                 graph.add(gtsam.PriorFactorPoint3(keys[k], np.asarray(init[k], float), noise))
         stamps = {kk: float(t) for kk in keys}
-        stamps.update({_anchor_key(a): float(t) for a in range(len(self.anchors))})  # never marginalized
+        stamps.update({anchor_key(a): float(t) for a in range(len(self.anchors))})  # never marginalized
         try:
             self.smoother.update(graph, values, stamps)
             est = np.stack([self.smoother.calculateEstimatePoint3(kk) for kk in keys])
@@ -254,7 +240,7 @@ class OnlineGO:
         if row not in self._track:
             return None
         try:
-            return np.stack([self.smoother.calculateEstimatePoint3(_key(row * self.n + k)) for k in range(self.n)])
+            return np.stack([self.smoother.calculateEstimatePoint3(key(row * self.n + k)) for k in range(self.n)])
         except RuntimeError:
             return None
 
