@@ -501,6 +501,8 @@ def test_place_model_tells_a_multipath_anchor_from_a_true_one_where_the_tag_is()
     assert rel[1, :, :2].max() < 3 and np.isnan(rel[1, :, 2]).all()  # true ranges / unheard
     assert np.isnan(rel[2:]).all()  # off the drive, no position
     assert (rel[np.isfinite(rel)] >= 1).all()  # never tighter than a typical range
+    rows = np.stack([place.row_sigma(at[i], heard[i]) for i in range(len(at))])  # the online localizer's lookup
+    np.testing.assert_array_equal(rows, rel)
     none = fit_place_model(pos, ranges, power, anchors, model, min_count=10_000)
     assert none.cells() == 0 and np.isnan(none.relative_sigma(at, heard)).all()
     with pytest.raises(ValueError, match="place cell"):
@@ -567,7 +569,7 @@ def test_baseline_with_the_power_range_model_is_tagged_and_checked(tmp_path, cap
     place, _ = baseline(compose_cfg(tmp_path / "place", [*data, "ranging.model=power", "ranging.place_cell=10",
                                                          "ranging.place_min_count=5"], "baseline"))
     out = capsys.readouterr().out
-    assert "place model: " in out and "solving again" in out
+    assert "place model: " in out and "in the second solve" in out
     assert 0 < place["baseline/place_share"] <= 1 and place["test/rmse_G"] != metrics["test/rmse_G"]
     client = mlflow.MlflowClient(os.environ["MLFLOW_TRACKING_URI"])
     runs = client.search_runs([e.experiment_id for e in client.search_experiments()], "tags.task = 'baseline'")
@@ -677,7 +679,7 @@ def test_sequences_solved_in_this_process_use_one_blas_thread(monkeypatch):
 
     blas = lambda: [p["num_threads"] for p in threadpoolctl.threadpool_info() if p["user_api"] == "blas"]  # noqa: E731
     seen = []
-    monkeypatch.setattr(est, "estimate", lambda *a, **k: seen.append(blas()) or np.zeros(1))
+    monkeypatch.setattr(est, "_solve", lambda *a, **k: seen.append(blas()) or (np.zeros(1), (0, 0)))
     with threadpoolctl.threadpool_limits(2, user_api="blas"):
         before = blas()
         got = est.estimate_all({"a": ((), {}), "b": ((), {})}, 1)

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from test_baselines import rmse_mid, simulate
 from uloc.baselines import gtsam_backend
 from uloc.baselines.go import GOConfig, GOProblem
 from uloc.baselines.online import OnlineGO, solve_online
+from uloc.baselines.ranging import PlaceModel
 
 pytestmark = pytest.mark.skipif(not gtsam_backend.available(), reason="gtsam not installed")
 CFG = GOConfig.plain(sigma_speed=0.5, outlier_gate=10.0, motion_dt="time", mode="online")
@@ -16,10 +18,10 @@ CFG = GOConfig.plain(sigma_speed=0.5, outlier_gate=10.0, motion_dt="time", mode=
 
 def test_an_online_estimate_does_not_depend_on_later_rows():
     _, anchors, t, pos, ranges = simulate(rows=300, seed=3)
-    first = solve_online(GOProblem(t, ranges, anchors), CFG)
+    first, _ = solve_online(GOProblem(t, ranges, anchors), CFG)
     later = ranges.copy()
     later[150:] = np.where(later[150:] > 0, later[150:] + np.random.default_rng(0).uniform(0, 30, later[150:].shape), 0)
-    second = solve_online(GOProblem(t, later, anchors), CFG)
+    second, _ = solve_online(GOProblem(t, later, anchors), CFG)
     np.testing.assert_array_equal(first[:150], second[:150])
     assert np.abs(first[150:] - second[150:]).max() > 0.1  # (and the later rows did change)
     assert rmse_mid(first, pos) < 0.5
@@ -31,7 +33,7 @@ def test_online_recovers_after_a_ten_second_outage():
     _, anchors, t, pos, ranges = simulate(rows=900, seed=4)
     out = ranges.copy()
     out[300:500] = 0.0
-    est = solve_online(GOProblem(t, out, anchors), CFG)
+    est, _ = solve_online(GOProblem(t, out, anchors), CFG)
     assert rmse_mid(est[:300], pos[:300]) < 0.5
     assert rmse_mid(est[600:], pos[600:]) < 0.5
     assert np.isfinite(est).all()
@@ -68,3 +70,55 @@ def test_a_track_starts_on_one_anchor_without_a_restart():
     est = np.stack([online.update(t[i], one[i]) for i in range(len(t))])
     assert online.restarts == 0 and np.isfinite(est).all()
     assert rmse_mid(est[120:], pos[120:]) < 0.5
+
+
+def test_the_learner_is_asked_only_where_its_prior_acts():
+    """go.online_learner=prior: the learner (a function) is called at the rows where no tag hears
+    more than learned_max_anchors anchors, and at no other row."""
+    _, anchors, t, pos, ranges = simulate(rows=300, seed=6)
+    few = ranges.copy()
+    heard = (ranges > 0).any(1).sum(0)
+    few[100:160, :, np.argsort(heard)[:-2]] = 0.0  # two anchors heard for 3 s
+    online = OnlineGO(anchors, replace_cfg(sigma_learned=0.5, learned_max_anchors=2, online_learner="prior"), 2)
+    asked = []
+    for i in range(len(t)):
+        online.update(t[i], few[i], lambda i=i: asked.append(i) or pos[i])
+    most = (few > 0).sum(-1).max(-1)
+    assert asked and set(asked) == set(np.flatnonzero(most <= 2))
+
+
+def test_a_place_model_weighs_each_range_by_the_predicted_place():
+    """A place model whose cells give one anchor a spread of 100 typical ranges: online, that
+    anchor's ranges (here 5 m long) stop pulling the track once it holds, as in the batch
+    solve; the sigmas come from the predicted position, so the estimates stay causal."""
+    _, anchors, t, pos, ranges = simulate(rows=400, seed=7)
+    biased = ranges.copy()
+    biased[:, :, 0] = np.where(biased[:, :, 0] > 0, biased[:, :, 0] + 5.0, 0.0)  # inside the 10 m gate
+    cells = {(i, j, 0): 100.0 for i in range(-30, 30) for j in range(-30, 30)}  # anchor 0, everywhere
+    place = PlaceModel(10.0, pd.Series(cells), 1.0)
+    cfg = replace_cfg(loss="linear")  # no robust loss: only the sigmas can discount the anchor
+    with_place, found = solve_online(GOProblem(t, biased, anchors), cfg, place=place)
+    without, _ = solve_online(GOProblem(t, biased, anchors), cfg)
+    assert found[0] > 0.9 * (biased[:, :, 0] > 0).sum() and found[1] == (biased > 0).sum()
+    assert rmse_mid(with_place[100:], pos[100:]) < 0.5 < rmse_mid(without[100:], pos[100:])
+
+
+def test_the_jump_check_follows_a_moving_vehicle():
+    """At 15 m/s the learner's own running median over the past 8 s lies 60 m behind it, so a
+    jump check against it would drop every estimate; the check against the track's prediction
+    plus the learner's recent offset keeps an accurate estimate and drops a 30 m jump."""
+    anchors = np.array([[-50.0, -60, 5], [50, -60, 4], [350, -60, 6], [350, 60, 5], [-50, 60, 3], [150, 70, 4]])
+    t = np.arange(301) * 0.05
+    pos = np.stack([np.stack([15 * t, np.zeros_like(t), np.full_like(t, 0.5)], 1)] * 2, 1)
+    pos[:, 1, 0] += 0.8
+    ranges = np.linalg.norm(pos[:, :, None] - anchors[None, None], axis=-1)
+    learned = pos + np.random.default_rng(1).normal(0, 0.3, pos.shape)
+    online = OnlineGO(anchors, replace_cfg(sigma_learned=0.5, learned_max_anchors=None, learned_jump=20.0), 2)
+    for i in range(300):
+        online.update(t[i], ranges[i], learned[i])
+    lagging = np.median(learned[140:300], axis=0)  # the causal form of the batch rule's median
+    assert np.linalg.norm(learned[300] - lagging, axis=-1).min() > 20
+    predicted = online._predict(t[300])
+    assert np.isfinite(online._learned_ok(learned[300], predicted)).all()
+    jumped = online._learned_ok(learned[300] + np.array([30.0, 0, 0]), predicted)
+    assert np.isnan(jumped).all()

@@ -16,7 +16,7 @@ import signal
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import threadpoolctl
@@ -37,6 +37,9 @@ class Job:
     problem: GOProblem
     cfg: GOConfig | None
     name: str = ""
+    # a PlaceModel (uloc.baselines.ranging): GO solves again with each heard range's sigma from
+    # the place of the first solution, where that place has one
+    place: object | None = None
 
 
 def start(problem: GOProblem, go_cfg: GOConfig | None, ranges: np.ndarray | None = None) -> np.ndarray:
@@ -50,38 +53,73 @@ def start(problem: GOProblem, go_cfg: GOConfig | None, ranges: np.ndarray | None
     return np.stack([p for p, _ in solved], axis=1)
 
 
-def estimate(job: Job, bar: bool = True) -> np.ndarray:
-    """Tag positions (T, tags, 3) in the anchors' frame; ``bar``: a progress bar over GO's windows."""
-    problem, cfg = job.problem, job.cfg
-    if job.method == "go" and cfg.mode == "online":  # row by row: no start or second passes
-        from uloc.baselines.online import solve_online
+class Starts:
+    """GO's starts for one problem: the first (multilateration of every range) and the
+    alternatives for ``go.map_start`` (without each heard anchor in turn), each computed when a
+    window first needs it and kept, so that windows and a second pass share them."""
 
-        return solve_online(problem, cfg.check())
-    init = start(problem, cfg if job.method == "go" else None)
+    def __init__(self, problem: GOProblem, cfg: GOConfig):
+        self.problem, self.cfg = problem, cfg
+        self.first = start(problem, cfg)
+        self._alternatives: list[np.ndarray] | None = None
+
+    def alternatives(self, s: int, e: int) -> list[np.ndarray]:
+        """The alternative starts over steps ``s:e``."""
+        if self._alternatives is None:
+            self._alternatives = []
+            for a in np.flatnonzero((self.problem.ranges > 0).any(axis=(0, 1))):
+                without = self.problem.ranges.copy()
+                without[..., a] = 0.0
+                self._alternatives.append(start(self.problem, self.cfg, without))
+        return [alt[s:e] for alt in self._alternatives]
+
+
+def _solve(job: Job, bar: bool = True) -> tuple[np.ndarray, tuple[int, int]]:
+    """:func:`estimate`'s positions, and (ranges with a place sigma, heard ranges) for a job with
+    a place model ((0, 0) without)."""
+    problem, cfg = job.problem, job.cfg
     if job.method == "multilateration":
-        return init
-    alternatives = None
-    if cfg.map_start is not None:  # the starts without each anchor heard (GOConfig.map_start)
-        alternatives = []
-        for a in np.flatnonzero((problem.ranges > 0).any(axis=(0, 1))):
-            without = problem.ranges.copy()
-            without[..., a] = 0.0
-            alternatives.append(start(problem, cfg, without))
+        return start(problem, None), (0, 0)
     progress_bar = tqdm(total=None, desc=job.name, unit="window", leave=False, disable=not bar)
 
     def progress(i, n):
         progress_bar.total = n
         progress_bar.update(1)
 
+    if cfg.mode == "online":  # row by row (causal), the place sigmas from each row's prediction: one pass
+        from uloc.baselines.online import solve_online
+
+        try:
+            return solve_online(problem, cfg.check(), progress, job.place)
+        finally:
+            progress_bar.close()
+    starts = Starts(problem, cfg)
+    alternatives = starts.alternatives if cfg.map_start is not None else None
+
+    def once(p):
+        return solve(p, starts.first, cfg, progress, alternatives)
+
     try:
-        return solve(problem, init, cfg, progress, alternatives)
+        X = once(problem)
+        if job.place is None:
+            return X, (0, 0)
+        rel = job.place.relative_sigma(X, problem.ranges)  # each range's sigma from the place of X
+        got = np.isfinite(rel)
+        progress_bar.reset()
+        X = once(replace(problem, rel_sigma=np.where(got, rel, problem.rel_sigma)))
+        return X, (int(got.sum()), int((problem.ranges > 0).sum()))
     finally:
         progress_bar.close()
 
 
-def _timed(job: Job) -> tuple[np.ndarray, float]:
+def estimate(job: Job, bar: bool = True) -> np.ndarray:
+    """Tag positions (T, tags, 3) in the anchors' frame; ``bar``: a progress bar over GO's windows."""
+    return _solve(job, bar)[0]
+
+
+def _timed(job: Job) -> tuple[tuple[np.ndarray, tuple[int, int]], float]:
     t0 = time.perf_counter()
-    return estimate(job, bar=False), time.perf_counter() - t0
+    return _solve(job, bar=False), time.perf_counter() - t0
 
 
 def _worker_init(parent: int | None = None) -> None:
@@ -110,22 +148,28 @@ def _stop(pool: ProcessPoolExecutor) -> None:
         proc.terminate()
 
 
-def _in_process(jobs: dict[str, Job]) -> dict[str, np.ndarray]:
+def _in_process(jobs: dict[str, Job]) -> dict[str, tuple[np.ndarray, tuple[int, int]]]:
     """The jobs solved one after another in this process, its BLAS on one thread as in the
     workers (restored after). GO's BLAS calls are on one window's vectors, too small to share out,
     and OpenBLAS's threads wait for each other actively, so more threads make a window slower,
     most of all beside another job (the measurements: docs/experiments.md, Idea 10)."""
     with threadpoolctl.threadpool_limits(1):
-        return {name: estimate(job) for name, job in jobs.items()}
+        return {name: _solve(job) for name, job in jobs.items()}
 
 
-def estimate_all(jobs: dict[str, Job], n_jobs: int) -> dict[str, np.ndarray]:
+def estimate_all(jobs: dict[str, Job], n_jobs: int, place_counts: dict | None = None) -> dict[str, np.ndarray]:
     """:func:`estimate` of each named job (a sequence), in ``n_jobs`` spawned worker
     processes (1, or a single job: in this process, with a bar over each sequence's windows; more:
-    a bar over the sequences, and one line per sequence as it finishes)."""
+    a bar over the sequences, and one line per sequence as it finishes). ``place_counts``, if
+    given, receives each job's (ranges with a place sigma, heard ranges)."""
     n_jobs = max(1, min(int(n_jobs), len(jobs)))
-    if n_jobs == 1:
-        return _in_process(jobs)
+    out = _in_process(jobs) if n_jobs == 1 else _in_pool(jobs, n_jobs)
+    if place_counts is not None:
+        place_counts.update({name: out[name][1] for name in jobs})
+    return {name: out[name][0] for name in jobs}
+
+
+def _in_pool(jobs: dict[str, Job], n_jobs: int) -> dict[str, tuple[np.ndarray, tuple[int, int]]]:
     out = {}
     try:
         # spawn, not fork: the parent has torch (and its thread pools) loaded, which fork does not copy safely
@@ -149,4 +193,4 @@ def estimate_all(jobs: dict[str, Job], n_jobs: int) -> dict[str, np.ndarray]:
         log.warning("baseline: the worker processes failed (%s); solving %d sequence(s) in this process",
                     exc, len(left))
         out.update(_in_process(left))
-    return {name: out[name] for name in jobs}
+    return out

@@ -52,6 +52,10 @@ class GOConfig:
     online_lag: float = _DEFAULTS["online_lag"]
     online_reset: float = _DEFAULTS["online_reset"]
     online_keep: int = _DEFAULTS["online_keep"]
+    # online: the learner's estimate at every row, or only at the rows where its prior acts
+    online_learner: str = _DEFAULTS["online_learner"]
+    # GTSAM's stopping rule per round: the relative cost decrease below which it stops
+    gtsam_tol: float = _DEFAULTS["gtsam_tol"]
     sigma_range: float = _DEFAULTS["sigma_range"]  # m
     sigma_acc: float = _DEFAULTS["sigma_acc"]  # m/s^2, constant-velocity prior
     lever: float | None = _DEFAULTS["lever"]  # m between the tags; None: no lever factor
@@ -193,6 +197,9 @@ class GOConfig:
         real("online_lag", what="a time in seconds > 0")
         real("online_reset", what="a time in seconds > 0")
         count("online_keep", 3, "a number of rows >= 3")
+        if self.online_learner not in ("every", "prior"):
+            bad("online_learner", "choose every or prior")
+        real("gtsam_tol", what="a fraction > 0")
         if self.loss not in LOSSES:
             bad("loss", f"choose {', '.join(LOSSES)}")
         count("irls_iters", 1, "a number of rounds >= 1")
@@ -436,8 +443,9 @@ def solve(problem: GOProblem, init: np.ndarray, cfg: GOConfig, progress=None, al
           priors=None) -> np.ndarray:
     """Tag positions (T, tags, 3) of ``problem`` from the start ``init`` (T, tags, 3), e.g. from
     multilateration. Windows are solved in order, each starting from the previous one's overlap
-    (and tied to it with ``sigma_stitch``). ``alternatives``: further starts (list of (T, tags,
-    3)) for ``cfg.map_start``; ``priors``: further factors as (class, options) pairs (default:
+    (and tied to it with ``sigma_stitch``). ``alternatives``: further starts for
+    ``cfg.map_start``, a list of (T, tags, 3) or a function of (s, e) giving them over steps
+    ``s:e`` (called only for a window off the map); ``priors``: further factors as (class, options) pairs (default:
     ``cfg.priors``'s); ``progress(i, n)`` after each window."""
     cfg.check()
     priors = cfg.extra_priors() if priors is None else list(priors)
@@ -463,7 +471,8 @@ def solve(problem: GOProblem, init: np.ndarray, cfg: GOConfig, progress=None, al
         window = problem.window(s, e, cfg, dt_typical, stitch)
         X = solve_window(window, out[s:e], cfg, priors)
         if cfg.map_start is not None and alternatives:
-            X = _map_start(X, window, init[s:e], [a[s:e] for a in alternatives], cfg, priors)
+            X = _map_start(X, window, init[s:e], alternatives(s, e) if callable(alternatives)
+                           else [a[s:e] for a in alternatives], cfg, priors)
         out[s:e] = X
         if progress is not None:
             progress(i + 1, len(starts))

@@ -211,13 +211,13 @@ def solve_window(window, x0: np.ndarray, cfg, priors=()) -> np.ndarray:
         graph = window.gtsam_graph = _Graph(window, cfg)
     rounds = cfg.irls_iters if (cfg.sigma_height is not None or cfg.sigma_road is not None) else 1
     gate_rounds = 0 if cfg.outlier_gate is None else cfg.gate_iters
-    params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(cfg.max_nfev)
-    params.setRelativeErrorTol(1e-8)
-    params.setAbsoluteErrorTol(1e-10)
     P = np.asarray(x0, float).reshape(window.T, window.n_tags, 3)
     for i in range(rounds + gate_rounds):
         values = graph.values(P)
-        result = gtsam.LevenbergMarquardtOptimizer(graph.round_graph(P, gate=i >= rounds), values, params).optimize()
-        P = graph.positions(result)
+        round_graph = graph.round_graph(P, gate=i >= rounds)
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(cfg.max_nfev)
+        params.setRelativeErrorTol(cfg.gtsam_tol)
+        params.setAbsoluteErrorTol(1e-10)
+        P = graph.positions(gtsam.LevenbergMarquardtOptimizer(round_graph, values, params).optimize())
     return P

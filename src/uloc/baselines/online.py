@@ -5,7 +5,8 @@ last ``go.online_lag`` seconds; older keys are marginalized out), and the estima
 own keys right after the update is the row's position, available as it arrives (causal). The
 factors are those of the batch graph (:mod:`uloc.baselines.gtsam_backend`), built per row:
 
-- the row's ranges (``RangeFactor3`` to the anchor keys, the robust loss), less those that
+- the row's ranges (``RangeFactor3`` to the anchor keys, the robust loss; with a place model,
+  each range's sigma from the place the row is predicted at), less those that
   disagree with the motion prediction by more than ``go.outlier_gate`` m once the track holds
   (a predictive gate: the online counterpart of the gate rounds);
 - the lever and the constant-velocity prior to the previous rows (per second with
@@ -58,7 +59,8 @@ class OnlineGO:
     (tags, 3) at that row, in the anchors' frame. ``smoothed(lag)`` returns the estimate of the
     row ``lag`` rows back, refined by the rows since."""
 
-    def __init__(self, anchors, cfg, n_tags: int = 2, scale=None, offset=None, ground=None, dt_typical: float = 0.05):
+    def __init__(self, anchors, cfg, n_tags: int = 2, scale=None, offset=None, ground=None, dt_typical: float = 0.05,
+                 place=None):
         if gtsam is None:
             raise ImportError("go.mode=online needs the gtsam package (pip install gtsam)")
         self.cfg, self.n = cfg, n_tags
@@ -67,6 +69,8 @@ class OnlineGO:
         self.scale = np.ones(A) if scale is None else np.asarray(scale, float)
         self.offset = np.zeros(A) if offset is None else np.asarray(offset, float)
         self.ground, self.dt_typical = ground, float(dt_typical)
+        self.place = place  # a PlaceModel: each range's sigma from where the tag is predicted to be
+        self.place_found = self.place_total = 0  # heard ranges given a place sigma, of all heard
         self.restarts = 0
         self.rows = 0  # rows seen
         self._learned = deque(maxlen=2 * cfg.learned_jump_window + 1)
@@ -84,6 +88,7 @@ class OnlineGO:
             graph.add(gtsam.NonlinearEqualityPoint3(anchor_key(a), p))
             values.insert(anchor_key(a), p)
         self._pending = (graph, values)
+        self._learned.clear()  # the learner's offsets from the track that ended
         self._track: list[int] = []  # the rows (key bases) in the current smoother, oldest first
         self._held = 0  # rows in a row with the track held by geometry (>= 3 anchors)
         self._since_heard = 0.0
@@ -119,32 +124,44 @@ class OnlineGO:
                 out[k] = [xy[0], xy[1], z if np.isfinite(z) else 0.0]
         return out
 
-    def _learned_ok(self, learned) -> np.ndarray | None:
-        """The learner's positions less its jumps (causal running median), or None."""
+    def _learned_ok(self, learned, predicted) -> np.ndarray | None:
+        """The learner's positions less its jumps, or None. A jump: the learner farther than
+        ``go.learned_jump`` m from where its recent rows put it, i.e. from the predicted position
+        plus the running median of its offset from the track over the last
+        ``2 go.learned_jump_window + 1`` rows where it was asked. (The batch rule's running median
+        of the learner itself, made causal, would lag behind a moving vehicle by half its window:
+        at 10 m/s, 40 m.)"""
         if learned is None:
             return None
         learned = np.asarray(learned, float)
-        self._learned.append(learned)
-        if self.cfg.learned_jump is None or len(self._learned) < 3 or not np.isfinite(learned).any():
+        if self.cfg.learned_jump is None or len(self._learned) < 3 or predicted is None:
             return learned
         past = np.stack(self._learned)
-        known = np.isfinite(past).all(axis=-1)  # (rows, tags)
-        if not known.all(axis=1).any():
+        known = np.isfinite(past).all(axis=(1, 2))  # the rows with every tag's offset
+        if not known.any():
             return learned
-        median = np.nanmedian(np.where(known[..., None], past, np.nan)[known.all(axis=1)], axis=0)
+        reference = predicted + np.median(past[known], axis=0)
         out = learned.copy()
         with np.errstate(invalid="ignore"):
-            out[np.linalg.norm(learned - median, axis=-1) > self.cfg.learned_jump] = np.nan
+            out[np.linalg.norm(learned - reference, axis=-1) > self.cfg.learned_jump] = np.nan
         return out
 
-    def update(self, t: float, ranges: np.ndarray, learned: np.ndarray | None = None,
-               rel_sigma: np.ndarray | None = None) -> np.ndarray:
+    def update(self, t: float, ranges: np.ndarray, learned=None, rel_sigma: np.ndarray | None = None) -> np.ndarray:
+        """The row's tag positions (tags, 3). ``learned``: the learner's positions (tags, 3) for
+        this row, or a function that gives them (called only where they are used: with
+        ``go.online_learner=prior`` at the rows where the learned prior acts), or None."""
         cfg, n = self.cfg, self.n
         ranges = np.asarray(ranges, float)
         heard = ranges > 0
         most = int(heard.sum(axis=-1).max())
-        learned = self._learned_ok(learned)
+        few = cfg.learned_max_anchors is None or most <= cfg.learned_max_anchors
         predicted = self._predict(t)
+        if cfg.online_learner == "prior" and not few:  # the learner is not asked where its prior does not act
+            learned = None
+        elif callable(learned):  # asked only here: a learner step costs more than GO's update
+            learned = learned()
+        raw = None if learned is None else np.asarray(learned, float)
+        learned = self._learned_ok(raw, predicted)
         last_t = self._history[-1][1] if self._history else None
         silent = self._since_heard + (0.0 if last_t is None else t - last_t)  # s since a range was heard
         if most > 0 and self._track and silent > cfg.online_reset:  # anchors back after a long outage:
@@ -168,7 +185,15 @@ class OnlineGO:
             keep = np.abs(resid) <= cfg.outlier_gate
         else:
             keep = np.ones(int(heard.sum()), bool)
-        sigma = cfg.sigma_range * (np.ones_like(ranges) if rel_sigma is None else np.asarray(rel_sigma, float))
+        rel = np.ones_like(ranges) if rel_sigma is None else np.asarray(rel_sigma, float)
+        if self.place is not None:
+            self.place_total += int(heard.sum())
+            if predicted is not None:  # causal: the place this row is predicted at, before its update
+                at = self.place.row_sigma(predicted, ranges)
+                got = np.isfinite(at)
+                rel = np.where(got, at, rel)
+                self.place_found += int(got.sum())
+        sigma = cfg.sigma_range * rel
         for j, (k, a) in enumerate(np.argwhere(heard)):
             if not keep[j]:
                 continue
@@ -197,7 +222,6 @@ class OnlineGO:
             z = self.ground(np.asarray(init, float)[:, :2])
             for k in np.flatnonzero(np.isfinite(z)):
                 graph.add(height(keys[k], z[k], cfg.sigma_height, _zeros([keys[k]])))
-        few = cfg.learned_max_anchors is None or most <= cfg.learned_max_anchors
         if learned is not None and cfg.sigma_learned is not None and few:
             huber = gtsam.noiseModel.mEstimator.Huber.Create(cfg.learned_f_scale)
             noise = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Isotropic.Sigma(3, cfg.sigma_learned))
@@ -230,6 +254,8 @@ class OnlineGO:
             self._track.append(row)
         self._held = self._held + 1 if most >= 3 else 0
         self._history.append((row, t, est))
+        if raw is not None:  # the learner's offset from the track, for the jump check
+            self._learned.append(raw - est)
         return est
 
     def smoothed(self, lag: int) -> np.ndarray | None:
@@ -245,13 +271,14 @@ class OnlineGO:
             return None
 
 
-def solve_online(problem, cfg, progress=None) -> np.ndarray:
+def solve_online(problem, cfg, progress=None, place=None) -> tuple[np.ndarray, tuple[int, int]]:
     """A whole sequence row by row through :class:`OnlineGO` (T, tags, 3): each row's causal
-    estimate, as a deployed localizer would have given it."""
+    estimate, as a deployed localizer would have given it; with a place model, also (heard ranges
+    given a place sigma, heard ranges)."""
     T, n = problem.ranges.shape[:2]
     dt = np.diff(problem.t)
     online = OnlineGO(problem.anchors, cfg, n, problem.scale, problem.offset, problem.ground,
-                      float(np.median(dt)) if len(dt) else 0.05)
+                      float(np.median(dt)) if len(dt) else 0.05, place)
     out = np.empty((T, n, 3))
     every = max(T // 100, 1)
     for i in range(T):
@@ -262,4 +289,4 @@ def solve_online(problem, cfg, progress=None) -> np.ndarray:
             progress((i + 1) // every, (T + every - 1) // every)
     if online.restarts:
         log.info("online GO: %d restart(s) over %d rows", online.restarts, T)
-    return out
+    return out, (online.place_found, online.place_total)

@@ -164,6 +164,21 @@ class PlaceModel:
         out[t, k, a] = np.maximum(found / self.ref_spread, 1.0)  # NaN (no value) stays NaN
         return out
 
+    def row_sigma(self, positions: np.ndarray, ranges: np.ndarray) -> np.ndarray:
+        """:meth:`relative_sigma` of one row (positions (tags, 3), ranges (tags, A)) by a dict
+        lookup (a pandas reindex per row costs ~1 ms; the online localizer calls this per row)."""
+        table = self.__dict__.get("_table")
+        if table is None:
+            table = self.__dict__["_table"] = {key: float(v) for key, v in self.spread.items()}
+        out = np.full(ranges.shape, np.nan)
+        for k, a in zip(*np.nonzero(ranges > 0), strict=True):
+            xy = positions[k, :2]
+            if np.isfinite(xy).all():
+                v = table.get((int(np.floor(xy[0] / self.cell)), int(np.floor(xy[1] / self.cell)), int(a)))
+                if v is not None:
+                    out[k, a] = max(v / self.ref_spread, 1.0)
+        return out
+
     def cells(self) -> int:
         """The (cell, anchor) pairs with a value."""
         return len(self.spread)

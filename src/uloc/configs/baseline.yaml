@@ -27,6 +27,11 @@ go:
   online_lag: 2.0     # s: the smoother's window (online)
   online_reset: 5.0   # s without any anchor heard: the track starts again when anchors return (online)
   online_keep: 200    # rows of estimates kept for smoothed(lag) (online)
+  online_learner: every  # every | prior: the learner's estimate taken at every row, or only at the rows where
+                      # its prior acts (learned_max_anchors), which are then also the rows of the jump check's
+                      # running median; a localizer then runs its learner only there (online)
+  gtsam_tol: 1.0e-5   # GTSAM's solver stops a round when the cost falls by less than this fraction; 1e-5 chosen
+                      # on the spatial hold-out over 1e-8 (the same RMSE, fewer iterations; docs/experiments.md) (gtsam)
   sigma_range: 0.3    # m
   sigma_acc: 2.0      # m/s^2 (constant-velocity prior)
   lever: 0.80         # m between the tags (null: no lever factor)

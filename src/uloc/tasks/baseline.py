@@ -20,7 +20,7 @@ from __future__ import annotations
 import logging
 import os
 import time
-from dataclasses import fields, replace
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 from omegaconf import OmegaConf
@@ -127,32 +127,33 @@ def go_config(node) -> GOConfig:
     return GOConfig(**options).check()
 
 
-def baseline(cfg):
-    resources.quiet_known_warnings()
-    resources.set_threads()  # torch and BLAS outside the solves (which run BLAS on one thread: estimate_all)
-    method, which = str(cfg.method), str(cfg.anchors)
-    ranging = cfg.ranging.model
-    if method not in METHODS:
-        raise ULocError(f"method={method}: choose from {', '.join(METHODS)}")
-    if which not in ANCHORS:
-        raise ULocError(f"anchors={which}: choose from {', '.join(ANCHORS)}")
-    if ranging not in RANGING:
-        raise ULocError(f"ranging.model={ranging}: choose from null, power")
-    go_cfg = go_config(cfg.go)
-    _check_place(cfg, method, ranging)
-    n_jobs = _n_jobs(cfg.get("n_jobs"))
-    learned_path = cfg.get("learned")
-    if learned_path is None:  # go.sigma_learned has a default; the prior acts only with learned=
-        go_cfg = replace(go_cfg, sigma_learned=None)
-    elif method == "go" and go_cfg.sigma_learned is None:
-        raise ULocError("learned= needs go.sigma_learned=<m> (the learned prior's sigma), not null")
-    if method != "go" and learned_path is not None:
-        raise ULocError(f"learned= is a prior of method=go, not of method={method}")
-    ref = go_cfg.learned_sigma_ref
-    if ref is not None and learned_path is None:
-        raise ULocError("go.learned_sigma_ref weighs the learned prior: it needs learned=<predictions.csv>")
-    road = go_cfg.sigma_road
-    learned_frame = None if learned_path is None else Estimates.read_frame(learned_path, "learned")
+@dataclass
+class Geometry:
+    """What GO needs of a site besides the test ranges: the data module (set up for ``test``), the
+    site, the anchors (frame G when surveyed, the labels' when calibrated) with their range scale
+    and offset, the map from the anchors' frame to the labels', the prior map (``GroundMap``), the
+    power and place range models, GO's options (sigma_range set for the range model) and the
+    metrics gathered on the way (the calibration's anchor errors)."""
+
+    dm: object
+    site: object
+    anchors: np.ndarray
+    scale: np.ndarray | None
+    offset: np.ndarray | None
+    to_label: object
+    ground: GroundMap | None
+    model: RangeModel | None
+    place: PlaceModel | None
+    go_cfg: GOConfig
+    label_in_l: bool
+    which: str
+    extra: dict
+
+
+def geometry(cfg, go_cfg: GOConfig, method: str = "go") -> Geometry:
+    """The site's :class:`Geometry` for ``cfg`` (a ``baseline`` config), fitted on its training
+    sequences where an option needs them."""
+    which, ranging, road = str(cfg.anchors), cfg.ranging.model, go_cfg.sigma_road
     dm = builders.build_datamodule(cfg.data)
     if not hasattr(dm, "site"):
         raise ULocError(f"data={dm.name}: the baselines need a site file with anchors (MCD-layout data)")
@@ -210,6 +211,37 @@ def baseline(cfg):
             place = _fit_place(cfg, train_in_a, train_ranges, train_power, anchors, scale, offset, model)
     if model is not None:  # the model's sigmas are relative to a typical range's: ranging.sigma_typical
         go_cfg = replace(go_cfg, sigma_range=float(cfg.ranging.sigma_typical))
+    return Geometry(dm, site, anchors, scale, offset, to_label, ground, model, place, go_cfg, label_in_l, which, extra)
+
+
+def baseline(cfg):
+    resources.quiet_known_warnings()
+    resources.set_threads()  # torch and BLAS outside the solves (which run BLAS on one thread: estimate_all)
+    method, which = str(cfg.method), str(cfg.anchors)
+    ranging = cfg.ranging.model
+    if method not in METHODS:
+        raise ULocError(f"method={method}: choose from {', '.join(METHODS)}")
+    if which not in ANCHORS:
+        raise ULocError(f"anchors={which}: choose from {', '.join(ANCHORS)}")
+    if ranging not in RANGING:
+        raise ULocError(f"ranging.model={ranging}: choose from null, power")
+    go_cfg = go_config(cfg.go)
+    _check_place(cfg, method, ranging)
+    n_jobs = _n_jobs(cfg.get("n_jobs"))
+    learned_path = cfg.get("learned")
+    if learned_path is None:  # go.sigma_learned has a default; the prior acts only with learned=
+        go_cfg = replace(go_cfg, sigma_learned=None)
+    elif method == "go" and go_cfg.sigma_learned is None:
+        raise ULocError("learned= needs go.sigma_learned=<m> (the learned prior's sigma), not null")
+    if method != "go" and learned_path is not None:
+        raise ULocError(f"learned= is a prior of method=go, not of method={method}")
+    ref = go_cfg.learned_sigma_ref
+    if ref is not None and learned_path is None:
+        raise ULocError("go.learned_sigma_ref weighs the learned prior: it needs learned=<predictions.csv>")
+    learned_frame = None if learned_path is None else Estimates.read_frame(learned_path, "learned")
+    g = geometry(cfg, go_cfg, method)
+    dm, site, anchors, scale, offset, to_label = g.dm, g.site, g.anchors, g.scale, g.offset, g.to_label
+    ground, model, place, go_cfg, extra = g.ground, g.model, g.place, g.go_cfg, g.extra
     split = dm.splits["test"]
     seqs = {s.name: s for s in dm.load_sequences("test")}
     ends = split.starts + dm.seq_len - 1
@@ -240,23 +272,18 @@ def baseline(cfg):
         problem = GOProblem(seq.t, ranges, anchors, scale, offset, rel_sigma,
                             None if learned_rows is None else learned_rows[rows[name]],
                             None if sigma_rows is None else sigma_rows[rows[name]], ground)
-        jobs[name] = Job(method, problem, go_cfg if method == "go" else None, name)
+        jobs[name] = Job(method, problem, go_cfg if method == "go" else None, name,
+                         place if method == "go" else None)
     procs = min(n_jobs, len(jobs)) if method == "go" else 1  # multilateration: seconds, not worth a process
     t0 = time.perf_counter()
-    estimates = estimate_all(jobs, procs)
-    if place is not None:  # the second solve, with each range's place sigma where its cell has one
-        found = total = 0
-        for name, job in jobs.items():
-            ranges = job.problem.ranges
-            rel = place.relative_sigma(estimates[name], ranges)
-            got = np.isfinite(rel)
-            jobs[name] = replace(job, problem=replace(job.problem, rel_sigma=np.where(got, rel, job.problem.rel_sigma)))
-            found, total = found + int(got.sum()), total + int((ranges > 0).sum())
+    counts: dict[str, tuple[int, int]] = {}
+    estimates = estimate_all(jobs, procs, counts)  # with a place model, each job solves twice (Job.place)
+    if place is not None and method == "go":
+        found, total = (sum(c[i] for c in counts.values()) for i in (0, 1))
         share = found / max(total, 1)
-        print(f"[uloc] place sigmas for {found:,} of {total:,} test ranges ({100 * share:.0f} %); solving again",
+        print(f"[uloc] place sigmas for {found:,} of {total:,} test ranges ({100 * share:.0f} %) in the second solve",
               flush=True)
         extra["baseline/place_share"] = share
-        estimates = estimate_all(jobs, procs)
     elapsed = time.perf_counter() - t0
     for name in split.names:
         pred[rows[name]] = to_label(estimates[name]).reshape(len(seqs[name]), -1)

@@ -4,10 +4,12 @@
 # (causal); the learner's estimate for a row is its window ending there, as a stream gives it.
 # What differs from mcd_best's batch GO: no map start (a window-level re-solve), the stitch has no
 # windows to tie, the zero-velocity prior acts only at rows where no tag hears three anchors, and
-# the outlier gate compares each range with the motion prediction. The place model's second pass
-# runs the rows again with each range's place sigma at the first pass's (causal) estimate.
+# the outlier gate compares each range with the motion prediction, and each range's place sigma
+# is looked up where the row is predicted to be (one pass, causal).
 #   python -m uloc run recipe=mcd_best_online seed=0
 #   python -m uloc run recipe=mcd_best_online seed=0 +reuse.learner=<a mcd_best run>/learner
+#   python -m uloc predict recipe=mcd_best_online ckpt_path=<learner ckpt> input=<csv> --stream
+#   python -m uloc export recipe=mcd_best_online ckpt_path=<learner ckpt> out=<bundle folder>
 name: mcd_best_online
 experiment_name: uloc-recipe-mcd-best-online
 stages:
@@ -32,10 +34,14 @@ stages:
       - method=go
       - anchors=surveyed            # site.yaml's anchors, frame G
       - ranging.model=power         # range bias and sigma per bin of first-path power and power gap
-      - ranging.place_cell=10       # and each anchor's spread per 10 m cell (GO solves twice; test-informed)
+      - ranging.place_cell=10       # and each anchor's spread per 10 m cell (test-informed)
       - go.motion_dt=time           # the motion priors per second, not per row
       - go.backend=gtsam
       - go.mode=online              # row by row, causal (GTSAM IncrementalFixedLagSmoother)
+      - go.online_learner=prior     # the learner asked only where its prior acts: a localizer runs it
+                                    # there only (on the spatial hold-out as accurate as every row)
+      - go.learned_f_scale=3.0      # the learned prior's Huber threshold, 3 sigmas: chosen online on the
+                                    # spatial hold-out (1, 3, 10: 4.82, 4.44, 4.72 m; docs/experiments.md)
       # baseline.yaml's GO defaults hold the rest: the learned prior (sigma 0.1 m, Huber 1 sigma,
       # only where no tag hears more than 2 anchors, without the learner's jumps of > 20 m from
       # its running median over the past rows), the height and speed priors, the outlier gate,
