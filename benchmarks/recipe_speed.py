@@ -1,16 +1,18 @@
 """The best recipe's geometric stage, scipy against GTSAM side by side, and the online per-row cost.
 
-    ULOC_DATA_DIR=../shared/data python benchmarks/recipe_speed.py [--learned <predictions.csv>]
-        [--ckpt <learner.ckpt>] [--json] [--skip-scipy] [--rows 2000]
+    ULOC_DATA_DIR=../shared/data python benchmarks/recipe_speed.py --learned <predictions.csv>
+        --ckpt <learner.ckpt> [--json] [--skip-scipy] [--online-only] [--rows 2000] [--n-jobs 2]
 
 * offline: GO of ``recipe=mcd_best`` (power and place range models, motion priors per second,
   stitched windows, the learned prior from ``--learned``, a learner run's predictions.csv on the
   MCD test split; without it GO has no learned prior) over the four MCD test sequences, once with
-  ``go.backend=scipy`` and once with ``go.backend=gtsam``, one process each (``n_jobs=1``), one
-  after the other in this run; seconds and per-sequence RMSE of each;
-* online: ``go.mode=online`` row by row over the first ``--rows`` rows of ntu_day_02 on one
-  thread: the per-row latency (median, p99) of the smoother, plus the learner's streaming step
-  when ``--ckpt`` names its checkpoint (the window stream of :mod:`uloc.models.streaming`).
+  ``go.backend=gtsam`` and once with ``go.backend=scipy``, one after the other in this run, each
+  in ``--n-jobs`` processes (default 2: the four sequences over two cores); the stage's seconds
+  (fitting the range models included) and per-sequence RMSE of each;
+* online: the localizer of ``recipe=mcd_best_online`` (:mod:`uloc.tasks.localizer`: the learner
+  from ``--ckpt`` and GO online, as ``predict recipe=mcd_best_online --stream`` runs it) over the
+  first ``--rows`` rows of ntu_day_02 on one thread: the per-row latency (median, p99), the
+  learner's step included where the localizer asks for it (``go.online_learner``).
 
 ``--json`` prints one JSON line with ``offline_s_scipy``, ``offline_s_gtsam``,
 ``online_ms_median``, ``online_ms_p99`` (and the per-sequence RMSE). These VMs drift by 20-30 %
@@ -30,13 +32,13 @@ from pathlib import Path
 import numpy as np
 
 
-def _geometry(backend: str, learned: str | None, out: Path) -> tuple[float, dict]:
+def _geometry(backend: str, learned: str | None, out: Path, n_jobs: int) -> tuple[float, dict]:
     from hydra import compose, initialize_config_module
 
     from uloc.tasks.baseline import baseline
 
     overrides = ["data=mcd", "method=go", "ranging.model=power", "ranging.place_cell=10", "go.motion_dt=time",
-                 "go.sigma_stitch=0.1", f"go.backend={backend}", "n_jobs=1", "logger=none",
+                 "go.sigma_stitch=0.1", f"go.backend={backend}", f"n_jobs={n_jobs}", "logger=none",
                  f"paths.output_dir={out / backend}"]
     if learned:
         overrides.append(f"learned={learned}")
@@ -48,47 +50,27 @@ def _geometry(backend: str, learned: str | None, out: Path) -> tuple[float, dict
                                       if k.startswith("test/rmse/")}
 
 
-def _online(rows: int, learned: str | None, ckpt: str | None) -> dict:
+def _online(rows: int, ckpt: str | None) -> dict:
+    """The online localizer of ``recipe=mcd_best_online`` (the learner from ``ckpt``, else GO
+    online without it) over the first ``rows`` rows of ntu_day_02, one thread: per-row latency."""
     import torch
     from hydra import compose, initialize_config_module
 
-    from uloc.baselines.go import GOConfig
-    from uloc.baselines.online import OnlineGO
-    from uloc.tasks import builders
+    from uloc.tasks import localizer
 
     torch.set_num_threads(1)
     with initialize_config_module(config_module="uloc.configs", version_base="1.3"):
-        cfg = compose("baseline", overrides=["data=mcd", "paths.output_dir=/tmp/uloc-bench"])
-    dm = builders.build_datamodule(cfg.data)
-    site = dm.site()
-    seq = next(s for s in dm.load_sequences("test") if s.name == "ntu_day_02")
-    ranges = seq.ranges[:rows]
-    go = GOConfig(motion_dt="time", mode="online", sigma_height=None, map_start=None)
-    online = OnlineGO(site.anchors, go, ranges.shape[1], dt_typical=float(np.median(np.diff(seq.t))))
-    stream = None
-    if ckpt:
-        from uloc.models.streaming import make_stream
-        from uloc.tasks.test import load_module
-
-        _, model = load_module(ckpt)
-        model.eval()
-        stream = make_stream(model, mode="window")
-    x = np.concatenate([ranges.reshape(len(ranges), -1)], axis=1).astype(np.float32)
-    times = []
-    for i in range(len(ranges)):
-        t0 = time.perf_counter()
-        learned_row = None
-        if stream is not None:
-            with torch.no_grad():
-                out = stream.push(torch.from_numpy(x[i]))  # None until the first window is full
-            if out is not None:
-                pos = out[0].numpy().reshape(-1, 3)
-                learned_row = site.to_g(pos) if dm.label_source == "slamprior" else pos
-        online.update(float(seq.t[i]), ranges[i], learned_row)
-        times.append(time.perf_counter() - t0)
-    ms = 1000 * np.asarray(times[50:])
+        cfg = compose("predict", overrides=["recipe=mcd_best_online", "input=-"])
+        if ckpt is None:
+            raise SystemExit("--ckpt <the learner's checkpoint> is needed for the online latency (learner included)")
+        loc, dm = localizer.from_recipe(cfg.recipe, ckpt)
+    seq = next(s for s in dm.load_sequences("test") if s.name == "ntu_day_02").slice(0, rows)
+    _, health, latency = localizer.run_file(loc, dm, seq)
+    ms = 1000 * latency[loc.layout.seq_len:]
+    asked = sum(h["source"] == "learner" for h in health)
     return {"online_ms_median": round(float(np.median(ms)), 3), "online_ms_p99": round(float(np.percentile(ms, 99)), 3),
-            "online_rows": len(ms), "online_learner_step": stream is not None, "online_restarts": online.restarts}
+            "online_rows": len(ms), "online_rows_on_learner": asked, "online_learner": loc.go_cfg.online_learner,
+            "online_restarts": int(sum(h["restarted"] for h in health))}
 
 
 def main(argv=None) -> int:
@@ -96,6 +78,7 @@ def main(argv=None) -> int:
     ap.add_argument("--learned", help="a learner run's predictions.csv on the MCD test split (the learned prior)")
     ap.add_argument("--ckpt", help="the learner's checkpoint, for the online learner step")
     ap.add_argument("--rows", type=int, default=2000, help="rows of ntu_day_02 streamed online")
+    ap.add_argument("--n-jobs", type=int, default=2, help="processes for the offline stage (the four sequences)")
     ap.add_argument("--skip-scipy", action="store_true", help="GTSAM only (the scipy stage takes ~25-35 min)")
     ap.add_argument("--online-only", action="store_true", help="only the online per-row latency")
     ap.add_argument("--json", action="store_true")
@@ -113,10 +96,10 @@ def main(argv=None) -> int:
 
     with contextlib.redirect_stdout(sys.stderr):  # the tasks' own tables: stdout keeps the result alone
         for backend in () if args.online_only else ("gtsam", *(() if args.skip_scipy else ("scipy",))):
-            seconds, rmse = _geometry(backend, args.learned, out)
+            seconds, rmse = _geometry(backend, args.learned, out, args.n_jobs)
             result[f"offline_s_{backend}"] = round(seconds, 1)
             result[f"rmse_{backend}"] = rmse
-        result.update(_online(args.rows, args.learned, args.ckpt))
+        result.update(_online(args.rows, args.ckpt))
     if args.json:
         print(json.dumps(result))
     else:

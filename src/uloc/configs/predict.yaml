@@ -1,15 +1,25 @@
 # python -m uloc predict ckpt_path=<file.ckpt> input=<packed CSV> [--stream] [out=<csv>]
+# python -m uloc predict recipe=mcd_best_online ckpt_path=<learner.ckpt> input=<csv> --stream
+# python -m uloc predict bundle=<export recipe=... folder> input=<csv> --stream
 # The data format, window length and scaler come from the checkpoint (the config it was trained
-# with); the input file may be any sequence in that format, labelled or not.
+# with); the input file may be any sequence in that format, labelled or not. With a recipe or a
+# bundle, the whole localizer runs row by row (the learner and GO online: uloc.tasks.localizer):
+# from a recipe it is fitted on the recipe's training data; a bundle carries all it needs.
 defaults:
   - _self_
   - paths: default
   - data: null
+  - recipe: null
 
 task_name: predict
 seed: 0
-ckpt_path: ???
+ckpt_path: null   # the learner's checkpoint (not with bundle=)
 input: ???
+# an exported localizer folder (python -m uloc export recipe=...)
+bundle: null
+# the input's site file: with recipe= or bundle=, its anchors must be the localizer's (default: the
+# site.yaml of the data layout the input lies in, <root>/<data>/site.yaml, where there is one)
+site: null
 # where the predictions go (default: <run dir>/predictions.csv)
 out: null
 # true (or --stream): feed the rows one at a time to the constant-cost streamer
@@ -21,6 +31,9 @@ stream_mode: window
 stream_compile: false
 # windows per forward pass in batch mode
 batch_size: 512
+
+# with recipe=: the recipe run's folder, where its overrides name {run_dir} (e.g. demo_sim's data)
+recipe_dir: null
 
 hydra:
   run:

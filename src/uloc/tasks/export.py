@@ -111,6 +111,8 @@ def export(cfg: DictConfig) -> tuple[dict[str, float], dict]:
     fmt = str(cfg.format)
     if fmt not in FORMATS:
         raise ULocError(f"format={fmt}: choose from {', '.join(FORMATS)}")
+    if cfg.get("recipe") is not None:
+        return _export_bundle(cfg)
     ckpt, model = load_module(cfg.ckpt_path)
     seq_len = int(cfg.seq_len or data_config(cfg, ckpt).get("seq_len", 20))
     out = Path(str(cfg.out)) if cfg.get("out") else reporting.output_dir(cfg) / FORMATS[fmt]
@@ -120,3 +122,19 @@ def export(cfg: DictConfig) -> tuple[dict[str, float], dict]:
           f"{model.hparams.input_dim}) unscaled, output {outputs} (B, {model.hparams.output_dim}) in metres "
           f"at the last step); max difference to the checkpoint on a test batch {diff:.1e}", flush=True)
     return {"export/max_abs_diff": diff}, {"path": out, "model": model}
+
+
+def _export_bundle(cfg: DictConfig) -> tuple[dict[str, float], dict]:
+    """``export recipe=<name> ckpt_path=<learner>``: the online localizer as one folder."""
+    from uloc.tasks import localizer
+
+    if cfg.get("ckpt_path") is None:
+        raise ULocError("export recipe=...: needs ckpt_path=<the learner's checkpoint>")
+    loc, _ = localizer.from_recipe(cfg.recipe, str(cfg.ckpt_path), cfg.get("recipe_dir"))
+    out = Path(str(cfg.out)) if cfg.get("out") else reporting.output_dir(cfg) / "bundle"
+    _, module = load_module(cfg.ckpt_path)
+    localizer.save_bundle(loc, out, module)
+    print(f"[uloc] exported the online localizer of recipe={cfg.recipe.name} ({cfg.ckpt_path}) -> {out}: "
+          f"{', '.join(localizer.FILES)}; run it with python -m uloc predict bundle={out} input=<csv> --stream",
+          flush=True)
+    return {}, {"path": out, "localizer": loc}

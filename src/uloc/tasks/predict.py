@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import torch
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from uloc.errors import ULocError
 from uloc.evaluation import scoring
@@ -74,6 +74,10 @@ def _stream(model, x: torch.Tensor, seq_len: int, mode: str, compile: bool):
 def predict(cfg: DictConfig) -> tuple[dict[str, float], dict]:
     resources.quiet_known_warnings()
     resources.set_threads()
+    if cfg.get("bundle") is not None or cfg.get("recipe") is not None:
+        return _predict_localizer(cfg)
+    if cfg.get("ckpt_path") is None:
+        raise ULocError("predict: needs ckpt_path=<file.ckpt> (or bundle=<folder>)")
     ckpt, model = load_module(cfg.ckpt_path)
     model.eval()
     dm = builders.build_datamodule(data_config(cfg, ckpt))
@@ -132,3 +136,57 @@ def predict(cfg: DictConfig) -> tuple[dict[str, float], dict]:
         print(f"[uloc] RMSE against the file's labels ({int(scored.sum()):,} windows, tag midpoint): "
               f"{metrics[key]:.3f} {dm.unit}")
     return metrics, {"model": model, "datamodule": dm, "predictions": out}
+
+
+def _predict_localizer(cfg: DictConfig) -> tuple[dict[str, float], dict]:
+    """``predict recipe=<name> ckpt_path=<learner>`` or ``predict bundle=<folder>``: the online
+    localizer row by row over the input file (always causal, whether or not --stream is given)."""
+    from tqdm import tqdm
+
+    from uloc.tasks import localizer
+
+    if cfg.get("bundle") is not None and cfg.get("recipe") is not None:
+        raise ULocError("predict: give bundle=<folder> or recipe=<name>, not both")
+    if cfg.get("bundle") is not None:
+        loc = localizer.load_bundle(cfg.bundle)
+        dm = builders.build_datamodule(OmegaConf.create(loc.layout.data))
+        source = f"bundle {cfg.bundle}"
+    else:
+        if cfg.get("ckpt_path") is None:
+            raise ULocError(f"predict recipe={cfg.recipe.name}: needs ckpt_path=<the learner's checkpoint>")
+        loc, dm = localizer.from_recipe(cfg.recipe, str(cfg.ckpt_path), cfg.get("recipe_dir"))
+        source = f"recipe={cfg.recipe.name}"
+    path = Path(str(cfg.input))
+    if not path.is_file():
+        raise ULocError(f"input {path}: file not found")
+    seq = dm.read_file(path)
+    localizer.check_file(loc, seq, path)
+    site = cfg.get("site") or localizer.site_of(path)  # given, or the file's own in the data layout
+    if site is not None:
+        localizer.check_site(loc, site)
+    with tqdm(total=len(seq), desc=path.name, unit="row", leave=False) as bar:
+        pos, health, latency = localizer.run_file(loc, dm, seq, progress=lambda i: bar.update(1))
+    n = pos.shape[1]
+    flat = pos.reshape(len(seq), -1)
+    frame = {"t": seq.t}
+    frame.update({f"pred_pt{k}{ax}": flat[:, 3 * k + j] for k in range(n) for j, ax in enumerate("xyz")})
+    if n > 1:
+        frame.update({f"pred_mid{ax}": pos[:, :, j].mean(1) for j, ax in enumerate("xyz")})
+    for key in ("anchors_heard", "source", "restarted"):
+        frame[key] = [h[key] for h in health]
+    out = Path(str(cfg.out)) if cfg.get("out") else reporting.output_dir(cfg) / "predictions.csv"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    pd.DataFrame(frame).to_csv(out, index=False, float_format="%.6f")
+    steady = latency[loc.layout.seq_len:] if len(latency) > loc.layout.seq_len else latency
+    metrics = {"predict/rows": float(len(seq)), "predict/step_ms_median": float(np.median(steady) * 1e3),
+               "predict/step_ms_p99": float(np.percentile(steady, 99) * 1e3),
+               "predict/restarts": float(sum(h["restarted"] for h in health))}
+    print(f"[uloc] {source}: {len(seq):,} rows of {path.name} one at a time -> {out}", flush=True)
+    print(f"[uloc] per-row latency (learner + GO online): median {metrics['predict/step_ms_median']:.2f} ms, "
+          f"p99 {metrics['predict/step_ms_p99']:.2f} ms ({torch.get_num_threads()} threads)")
+    labels = seq.pos[:, list(loc.layout.tag_index)]
+    if np.isfinite(labels).all() and np.abs(labels).sum() > 0:  # the file's own labels (frame of its labels)
+        err = pos.mean(1) - labels.mean(1)
+        metrics["predict/rmse"] = scoring.rmse(err)
+        print(f"[uloc] RMSE against the file's labels ({len(seq):,} rows, tag midpoint): {metrics['predict/rmse']:.3f} m")
+    return metrics, {"predictions": out, "localizer": loc}

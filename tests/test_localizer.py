@@ -1,0 +1,75 @@
+"""The online localizer (uloc.tasks.localizer): a recipe's learner and GO online, row by row, in
+process and from an exported bundle that runs without the training data."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+import yaml
+from conftest import TINY_SIM, run_cli, run_cli_here
+
+from uloc.baselines import gtsam_backend
+
+pytestmark = [pytest.mark.slow, pytest.mark.skipif(not gtsam_backend.available(), reason="gtsam not installed")]
+# the demo recipe's geometric stage on the same tiny simulated data as its learner
+GEOMETRY = "recipe.stages.geometry.extra=" + json.dumps([o for o in TINY_SIM if o.startswith("data.")])
+
+
+def _fit(tmp_path):
+    res = run_cli_here(["fit", "experiment=demo_sim", *TINY_SIM, "logger=none", "hydra.run.dir=run"], tmp_path)
+    assert res.returncode == 0, res.stderr[-3000:]
+    return next((tmp_path / "run" / "checkpoints").glob("best-*.ckpt")), tmp_path / "run" / "sim_data" / "sim"
+
+
+def test_bundle_round_trip_without_the_training_data(tmp_path):
+    """export recipe=demo_sim writes a folder that predict runs on a copied CSV in another folder
+    with no data root: the same estimates, row by row, as the localizer built in process."""
+    ckpt, data = _fit(tmp_path)
+    csv = data / "slamprior" / "sim_test_1_packed.csv"
+    recipe = ["recipe=demo_sim", f"recipe_dir={tmp_path / 'run'}", GEOMETRY, f"ckpt_path={ckpt}"]
+    here = run_cli_here(["predict", *recipe, f"input={csv}", "out=inproc.csv", "--stream"], tmp_path)
+    assert here.returncode == 0, here.stderr[-3000:]
+    assert "per-row latency (learner + GO online)" in here.stdout
+    exported = run_cli_here(["export", *recipe, "out=bundle"], tmp_path)
+    assert exported.returncode == 0, exported.stderr[-3000:]
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (elsewhere / "mine.csv").write_text(csv.read_text())
+    res = run_cli(["predict", f"bundle={tmp_path / 'bundle'}", "input=mine.csv", "out=bundle.csv", "--stream"],
+                  elsewhere, env_extra={"ULOC_DATA_DIR": str(tmp_path / "absent")})
+    assert res.returncode == 0, res.stderr[-3000:]
+    a, b = pd.read_csv(tmp_path / "inproc.csv"), pd.read_csv(elsewhere / "bundle.csv")
+    assert len(a) == len(pd.read_csv(csv)) and list(a.columns) == list(b.columns)
+    assert {"pred_pt0x", "pred_midz", "anchors_heard", "source", "restarted"} <= set(a.columns)
+    pred = [c for c in a.columns if c.startswith("pred_")]
+    np.testing.assert_allclose(a[pred].to_numpy(), b[pred].to_numpy(), atol=1e-6)
+    assert (a.source == b.source).all() and set(a.source) <= {"ranges", "learner", "motion"}
+    rmse = float(next(ln for ln in res.stdout.splitlines() if "RMSE against" in ln).split(":")[-1].split()[0])
+    assert rmse < 2.0  # the simulator's test drive, within its 0.1 m range noise's reach
+
+
+def test_a_bundle_refuses_another_layout_and_a_broken_folder(tmp_path):
+    ckpt, data = _fit(tmp_path)
+    recipe = ["recipe=demo_sim", f"recipe_dir={tmp_path / 'run'}", GEOMETRY, f"ckpt_path={ckpt}"]
+    assert run_cli_here(["export", *recipe, "out=bundle"], tmp_path).returncode == 0
+    csv = data / "slamprior" / "sim_test_1_packed.csv"
+    site = yaml.safe_load((data / "site.yaml").read_text())
+    site["anchors"]["anchor_3"][0] += 2.0  # another survey
+    (tmp_path / "moved.yaml").write_text(yaml.safe_dump(site))
+    res = run_cli_here(["predict", "bundle=bundle", f"input={csv}", "site=moved.yaml"], tmp_path)
+    assert res.returncode == 1
+    assert res.stderr.strip().splitlines()[-1].startswith("uloc: error: site moved.yaml: anchor 3 is 2.00 m from")
+    header = csv.read_text().splitlines()[0].split(",")
+    keep = [i for i, c in enumerate(header) if not c.endswith("_9")]  # a site with one anchor less
+    rows = [",".join(ln.split(",")[i] for i in keep) for ln in csv.read_text().splitlines()]
+    (tmp_path / "fewer.csv").write_text("\n".join(rows) + "\n")
+    res = run_cli_here(["predict", "bundle=bundle", "input=fewer.csv"], tmp_path)
+    assert res.returncode == 1 and res.stderr.strip().splitlines()[-1].startswith("uloc: error: fewer.csv")
+    (tmp_path / "bundle" / "ranging.npz").unlink()
+    res = run_cli_here(["predict", "bundle=bundle", f"input={csv}"], tmp_path)
+    assert res.returncode == 1 and "ranging.npz missing" in res.stderr.strip().splitlines()[-1]
+    res = run_cli_here(["predict", "bundle=nowhere", "input=fewer.csv"], tmp_path)
+    assert res.stderr.strip().splitlines()[-1] == "uloc: error: bundle nowhere: not a folder"
