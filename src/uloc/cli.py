@@ -35,6 +35,9 @@ VERBS = {
                "a checkpoint's estimates through a causal filter tuned on validation: smooth ckpt_path=<file.ckpt>"),
     "check-data": ("uloc.tasks.check_data", "check_data",
                    "data quality report: range consistency, anchor ID swaps, coverage, visibility"),
+    "perturb": ("uloc.tasks.perturb", "perturb",
+                "a packed CSV with anchor and radio faults injected: perturb input=<csv> out=<csv> "
+                "'faults=[{kind: dead, anchor: 3}]'"),
     "ingest": ("uloc.tasks.ingest", "ingest_task",
                "ROS bags -> packed CSV: ingest bag=<file|folder> poses=<pose file> out=<csv>"),
     "aggregate": ("uloc.tasks.aggregate", "aggregate_task",

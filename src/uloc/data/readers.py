@@ -213,6 +213,22 @@ def read_mcd_csv(path: str | Path, name: str | None = None) -> Sequence:
     )
 
 
+def write_mcd_csv(path: str | Path, seq: Sequence) -> Path:
+    """``seq`` (two tags, MCD's ten anchors, with power) as a packed MCD CSV that
+    :func:`read_mcd_csv` reads back (six decimals, as the simulator writes)."""
+    path = Path(path)
+    n = len(seq.t)
+    power = seq.power if seq.power is not None else np.full((*seq.ranges.shape, 2), -200.0)
+    uwb = np.concatenate([seq.ranges[..., None], power], axis=-1).reshape(n, -1)
+    rows = np.concatenate([seq.t[:, None], seq.pos.reshape(n, -1), uwb], axis=1)
+    if rows.shape[1] != len(MCD_COLUMNS):
+        raise DataFormatError(path, f"a sequence of {seq.ranges.shape[1]} tags and {seq.ranges.shape[2]} anchors "
+                              f"is not the MCD layout ({MCD_N_TAGS} tags, {MCD_N_ANCHORS} anchors)")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savetxt(path, rows, delimiter=",", fmt="%.6f", header=",".join(MCD_COLUMNS), comments="# ")
+    return path
+
+
 def read_ronet_csv(
     path: str | Path, name: str | None = None, n_anchors: int = 8, period: float = 0.05
 ) -> Sequence:

@@ -1,0 +1,75 @@
+"""Fault injection (uloc.data.faults, ``python -m uloc perturb``): each fault class does what it
+says, deterministically, and bad faults are one-line errors."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from conftest import run_cli_here
+from uloc.data.faults import Fault, apply
+from uloc.data.readers import read_mcd_csv
+from uloc.data.sim import write_sim_dataset
+from uloc.errors import ULocError
+
+
+@pytest.fixture
+def seq(tmp_path):
+    root = write_sim_dataset(tmp_path / "sim", {"s": 1200}, seed=4)
+    return read_mcd_csv(root / "sim" / "slamprior" / "s_packed.csv")
+
+
+def busiest(seq) -> int:
+    return int(np.argmax((seq.ranges > 0).sum(axis=(0, 1))))
+
+
+def test_each_fault_class_changes_what_it_names(seq):
+    a = busiest(seq)
+    heard = seq.ranges > 0
+    rel = seq.t - seq.t[0]
+    dead, _ = apply(seq, [Fault("dead", anchor=a, start=10.0, end=30.0)])
+    span = (rel >= 10) & (rel < 30)
+    assert not (dead.ranges[span][..., a] > 0).any() and (dead.power[span][..., a, :][~heard[span][..., a]] <= -200).all()
+    np.testing.assert_array_equal(dead.ranges[~span], seq.ranges[~span])
+    biased, _ = apply(seq, [Fault("bias", anchor=a, meters=1.0)])
+    np.testing.assert_allclose(biased.ranges[..., a][heard[..., a]], seq.ranges[..., a][heard[..., a]] + 1.0)
+    np.testing.assert_array_equal(np.delete(biased.ranges, a, axis=2), np.delete(seq.ranges, a, axis=2))
+    scaled, _ = apply(seq, [Fault("scale", anchor=a, factor=1.01)])
+    np.testing.assert_allclose(scaled.ranges[..., a][heard[..., a]], seq.ranges[..., a][heard[..., a]] * 1.01)
+    dropped, report = apply(seq, [Fault("dropout", rate=0.3)], seed=1)
+    lost = heard & ~(dropped.ranges > 0)
+    assert abs(lost.sum() / heard.sum() - 0.3) < 0.03 and report == [{"kind": "dropout", "ranges": int(lost.sum())}]
+    nlos, report = apply(seq, [Fault("nlos", rate=6.0, burst=2.0, meters=10.0)], seed=2)
+    longer = nlos.ranges - seq.ranges
+    assert report[0]["ranges"] > 0 and ((longer == 0) | ((longer >= 5.0) & (longer <= 10.0))).all()
+    other = (a + 1) % seq.ranges.shape[2]
+    swapped, _ = apply(seq, [Fault("swap", anchors=(a, other))])
+    np.testing.assert_array_equal(swapped.ranges[..., a], seq.ranges[..., other])
+    np.testing.assert_array_equal(swapped.power[..., other, :], seq.power[..., a, :])
+    again, _ = apply(seq, [Fault("dropout", rate=0.3)], seed=1)
+    np.testing.assert_array_equal(again.ranges, dropped.ranges)  # deterministic given the seed
+    np.testing.assert_array_equal(dropped.pos, seq.pos)  # labels untouched
+
+
+def test_perturb_writes_a_file_the_readers_take_and_refuses_bad_faults(tmp_path, seq):
+    src = seq.path
+    res = run_cli_here(["perturb", f"input={src}", "out=out/p.csv", "faults=[{kind: dead, anchor: 0}]", "seed=3"],
+                       tmp_path)
+    assert res.returncode == 0, res.stderr[-2000:]
+    back = read_mcd_csv(tmp_path / "out" / "p.csv")
+    assert not (back.ranges[..., 0] > 0).any()
+    np.testing.assert_allclose(back.ranges[..., 1:], seq.ranges[..., 1:], atol=1e-6)
+    meta = json.loads((tmp_path / "out" / "p.csv.faults.json").read_text())
+    assert meta["seed"] == 3 and meta["faults"] == [{"kind": "dead", "anchor": 0}]
+    for faults, message in (("[{kind: melt}]", "faults[0]: kind=melt: choose from"),
+                            ("[{kind: dead}]", "faults[0]: kind=dead needs anchor"),
+                            ("[{kind: dead, anchor: 12}]", "anchor 12 is not an anchor index 0..9"),
+                            ("[{kind: bias, anchor: 1, meter: 1}]", "kind=bias has no option meter"),
+                            ("[{kind: dropout, rate: 2}]", "rate=2 is not a probability"),
+                            ("[]", "faults: give a list of faults")):
+        res = run_cli_here(["perturb", f"input={src}", "out=bad.csv", f"faults={faults}"], tmp_path)
+        assert res.returncode == 1 and message in res.stderr.strip().splitlines()[-1], (faults, res.stderr[-500:])
+    with pytest.raises(ULocError, match="kind=swap: anchors must be two different"):
+        Fault.parse({"kind": "swap", "anchors": [2, 2]}, 10)
