@@ -54,6 +54,7 @@ GROUPS = {
     "best": (["results/2026-12-14/mcd_go_power_place_prior_time_stitch_seed*.json"], None),
     "run_best": (["results/2026-12-20/mcd_best_seed*.json"], None),
     "run_go": (["results/2026-12-20/recipe_go_seed*.json"], None),
+    "run_online": (["results/2026-12-20/mcd_best_online_seed*.json"], None),
     "ronet_cosine150": (["results/2026-12-14/ronet_mamba_cosine150_seed*.json"], None),
     "ronet_cosine60": (["results/2026-12-14/ronet_mamba_cosine60_seed*.json"], None),
     "ronet_bilstm_cosine30": (["results/2026-12-14/ronet_bilstm_cosine30_seed*.json"], None),
@@ -195,6 +196,22 @@ def mcd_run_seeds() -> str:
     return table(head, rows)
 
 
+def mcd_online() -> str:
+    """recipe=mcd_best_online per seed (paper metric and frame G) beside recipe=mcd_best's same
+    seeds and the paper's ULOC, with the online/batch ratio."""
+    on, run = group("run_online"), group("run_best")
+    head = (["sequence"] + [f"online, seed {s}" for s in on.seeds] + [f"online frame G, seed {s}" for s in on.seeds]
+            + [f"batch (`mcd_best`), seed {s}" for s in on.seeds] + ["paper ULOC"])
+    rows = []
+    for seq in MCD:
+        rows.append([seq] + [on.seed(s, f"test/rmse/{seq}") for s in on.seeds]
+                    + [on.seed(s, f"test/rmse_G/{seq}") for s in on.seeds]
+                    + [run.seed(s, f"test/rmse/{seq}") for s in on.seeds] + [f"{PAPER_MCD['ULOC'][seq]:.2f}"])
+    rows.append(["uncovered day_10 / night_04"] + [on.uncovered(s) for s in on.seeds] + ["–"] * len(on.seeds)
+                + [run.uncovered(s) for s in on.seeds] + ["–"])
+    return table(head, rows)
+
+
 def ronet_headline() -> str:
     ours, bilstm = group("ronet_cosine150"), group("ronet_bilstm_150")
     return (f"RoNet (centimetres, both test files; trained on three of RoNet's validation files, as its "
@@ -278,9 +295,9 @@ def ronet() -> str:
 #: file -> {block name: its generator}
 BLOCKS = {
     "README.md": {"mcd-headline": mcd_headline, "mcd-best-print": mcd_best_print,
-                  "mcd-best-range": mcd_best_range, "ronet-headline": ronet_headline},
+                  "mcd-best-range": mcd_best_range, "ronet-headline": ronet_headline, "mcd-online": mcd_online},
     "docs/results.md": {"mcd-main": mcd_main, "mcd-best-seeds": mcd_best_seeds, "mcd-run": mcd_run_seeds,
-                        "mcd-steps": mcd_steps,
+                        "mcd-steps": mcd_steps, "mcd-online": mcd_online,
                         "ronet": ronet},
 }
 
