@@ -63,7 +63,7 @@ def _online(rows: int, ckpt: str | None) -> dict:
         cfg = compose("predict", overrides=["recipe=mcd_best_online", "input=-"])
         if ckpt is None:
             raise SystemExit("--ckpt <the learner's checkpoint> is needed for the online latency (learner included)")
-        loc, dm = localizer.from_recipe(cfg.recipe, ckpt)
+        loc, dm, _ = localizer.from_recipe(cfg.recipe, ckpt)
     seq = next(s for s in dm.load_sequences("test") if s.name == "ntu_day_02").slice(0, rows)
     _, health, latency = localizer.run_file(loc, dm, seq)
     ms = 1000 * latency[loc.layout.seq_len:]

@@ -7,8 +7,8 @@ import json
 
 import numpy as np
 import pytest
-
 from conftest import run_cli_here
+
 from uloc.data.faults import Fault, apply
 from uloc.data.readers import read_mcd_csv
 from uloc.data.sim import write_sim_dataset

@@ -77,7 +77,7 @@ class Fault:
                 raise ULocError(f"{where}: kind={kind}: anchor {a!r} is not an anchor index 0..{n_anchors - 1}")
         if fault.anchors is not None and (len(fault.anchors) != 2 or fault.anchors[0] == fault.anchors[1]):
             raise ULocError(f"{where}: kind=swap: anchors must be two different indices, got {list(fault.anchors)}")
-        if kind in ("dropout",) and not 0.0 <= float(fault.rate) <= 1.0:
+        if kind == "dropout" and not 0.0 <= float(fault.rate) <= 1.0:
             raise ULocError(f"{where}: kind=dropout: rate={fault.rate} is not a probability in [0, 1]")
         if kind == "nlos" and (float(fault.rate) < 0 or float(fault.burst) <= 0):
             raise ULocError(f"{where}: kind=nlos: rate (bursts per minute) must be >= 0 and burst (s) > 0")

@@ -225,8 +225,13 @@ def write_mcd_csv(path: str | Path, seq: Sequence) -> Path:
         raise DataFormatError(path, f"a sequence of {seq.ranges.shape[1]} tags and {seq.ranges.shape[2]} anchors "
                               f"is not the MCD layout ({MCD_N_TAGS} tags, {MCD_N_ANCHORS} anchors)")
     path.parent.mkdir(parents=True, exist_ok=True)
+    return write_mcd_rows(path, rows)
+
+
+def write_mcd_rows(path: str | Path, rows: np.ndarray) -> Path:
+    """Rows (T, 67) in the packed MCD column order as a CSV with its ``# t,pt0x,...`` header."""
     np.savetxt(path, rows, delimiter=",", fmt="%.6f", header=",".join(MCD_COLUMNS), comments="# ")
-    return path
+    return Path(path)
 
 
 def read_ronet_csv(

@@ -18,7 +18,7 @@ import numpy as np
 import yaml
 
 from uloc.data.mcd import MCDDataModule
-from uloc.data.readers import MCD_COLUMNS
+from uloc.data.readers import write_mcd_rows
 
 log = logging.getLogger(__name__)
 
@@ -103,14 +103,12 @@ def write_sim_dataset(root: str | Path, sequences: dict[str, int], seed: int = 0
     root = Path(root)
     rng = np.random.default_rng(seed)
     anchors = sim_anchors(cfg, rng)
-    header = ",".join(MCD_COLUMNS)
     for folder in ("gndtruth", "slamprior"):
         (root / "sim" / folder).mkdir(parents=True, exist_ok=True)
     for i, (name, n_rows) in enumerate(sequences.items()):
         truth, prior = sim_sequence(cfg, anchors, int(n_rows), rng, t0=1.6e9 + 1000.0 * i)
         for folder, rows in (("gndtruth", truth), ("slamprior", prior)):
-            np.savetxt(root / "sim" / folder / f"{name}_packed.csv", rows, delimiter=",",
-                       fmt="%.6f", header=header, comments="# ")
+            write_mcd_rows(root / "sim" / folder / f"{name}_packed.csv", rows)
     # the site file: anchors in G; slamprior labels are truth plus a bias, in the same frame
     site = {"anchors": {f"anchor_{a}": [float(v) for v in anchors[a]] for a in range(len(anchors))},
             "T_G_L": np.eye(4).tolist()}

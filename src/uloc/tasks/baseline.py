@@ -132,8 +132,9 @@ class Geometry:
     """What GO needs of a site besides the test ranges: the data module (set up for ``test``), the
     site, the anchors (frame G when surveyed, the labels' when calibrated) with their range scale
     and offset, the map from the anchors' frame to the labels', the prior map (``GroundMap``), the
-    power and place range models, GO's options (sigma_range set for the range model) and the
-    metrics gathered on the way (the calibration's anchor errors)."""
+    power and place range models, GO's options (sigma_range set for the range model), the
+    training sequences' median step (s; None without them) and the metrics gathered on the way
+    (the calibration's anchor errors)."""
 
     dm: object
     site: object
@@ -147,6 +148,7 @@ class Geometry:
     go_cfg: GOConfig
     label_in_l: bool
     which: str
+    dt_typical: float | None
     extra: dict
 
 
@@ -211,7 +213,9 @@ def geometry(cfg, go_cfg: GOConfig, method: str = "go") -> Geometry:
             place = _fit_place(cfg, train_in_a, train_ranges, train_power, anchors, scale, offset, model)
     if model is not None:  # the model's sigmas are relative to a typical range's: ranging.sigma_typical
         go_cfg = replace(go_cfg, sigma_range=float(cfg.ranging.sigma_typical))
-    return Geometry(dm, site, anchors, scale, offset, to_label, ground, model, place, go_cfg, label_in_l, which, extra)
+    dt_typical = float(np.median(np.concatenate([np.diff(s.t) for s in train]))) if train else None
+    return Geometry(dm, site, anchors, scale, offset, to_label, ground, model, place, go_cfg, label_in_l, which,
+                    dt_typical, extra)
 
 
 def baseline(cfg):

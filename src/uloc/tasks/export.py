@@ -130,9 +130,8 @@ def _export_bundle(cfg: DictConfig) -> tuple[dict[str, float], dict]:
 
     if cfg.get("ckpt_path") is None:
         raise ULocError("export recipe=...: needs ckpt_path=<the learner's checkpoint>")
-    loc, _ = localizer.from_recipe(cfg.recipe, str(cfg.ckpt_path), cfg.get("recipe_dir"))
+    loc, _, module = localizer.from_recipe(cfg.recipe, str(cfg.ckpt_path), cfg.get("recipe_dir"))
     out = Path(str(cfg.out)) if cfg.get("out") else reporting.output_dir(cfg) / "bundle"
-    _, module = load_module(cfg.ckpt_path)
     localizer.save_bundle(loc, out, module)
     print(f"[uloc] exported the online localizer of recipe={cfg.recipe.name} ({cfg.ckpt_path}) -> {out}: "
           f"{', '.join(localizer.FILES)}; run it with python -m uloc predict bundle={out} input=<csv> --stream",

@@ -34,6 +34,7 @@ from uloc.baselines.go import GOConfig, GroundMap
 from uloc.baselines.online import OnlineGO
 from uloc.baselines.ranging import PlaceModel, RangeModel
 from uloc.errors import ULocError
+from uloc.evaluation.site import Site
 
 BUNDLE_VERSION = 1
 FILES = ("bundle.json", "learner.pt2", "site.yaml", "ranging.npz", "ground.npz")
@@ -55,11 +56,11 @@ class Localizer:
     """One row at a time: :meth:`step` (t, the row's input features, ranges (tags, A), power
     (tags, A, 2) or None) -> (tag positions (tags, 3) in the labels' frame, health)."""
 
-    def __init__(self, learner, layout: Layout, anchors: np.ndarray, T_G_L: np.ndarray, go_cfg: GOConfig,
+    def __init__(self, learner, layout: Layout, site: Site, go_cfg: GOConfig,
                  range_model: RangeModel | None, place: PlaceModel | None, ground: GroundMap | None,
                  dt_typical: float):
         self.learner, self.layout = learner, layout
-        self.anchors, self.T_G_L = np.asarray(anchors, float), np.asarray(T_G_L, float)
+        self.site = site  # the anchors (frame G) and T_G_L
         self.go_cfg, self.range_model, self.place, self.ground = go_cfg, range_model, place, ground
         self.dt_typical = float(dt_typical)
         self.recipe_name: str | None = None  # the recipe it was built from (kept in a bundle)
@@ -68,15 +69,15 @@ class Localizer:
     def reset(self) -> None:
         """Forget every row: the next is the first of a new drive."""
         self.window: deque = deque(maxlen=self.layout.seq_len)
-        self.online = OnlineGO(self.anchors, self.go_cfg, len(self.layout.tag_index), ground=self.ground,
+        self.online = OnlineGO(self.site.anchors, self.go_cfg, len(self.layout.tag_index), ground=self.ground,
                                dt_typical=self.dt_typical, place=self.place)
 
     # -- frames -------------------------------------------------------------------------
     def _to_g(self, p):
-        return p @ self.T_G_L[:3, :3].T + self.T_G_L[:3, 3] if self.layout.label_source == "slamprior" else p
+        return self.site.to_g(p) if self.layout.label_source == "slamprior" else p
 
     def _to_label(self, p):
-        return (p - self.T_G_L[:3, 3]) @ self.T_G_L[:3, :3] if self.layout.label_source == "slamprior" else p
+        return self.site.to_l(p) if self.layout.label_source == "slamprior" else p
 
     def learned_now(self) -> np.ndarray | None:
         """The learner's tag positions (tags, 3) in frame G for the window ending at the last row
@@ -130,11 +131,12 @@ def _geometry_stage(recipe) -> dict:
     return found[-1]
 
 
-def from_recipe(recipe, ckpt_path: str, run_dir=None) -> tuple[Localizer, object]:
+def from_recipe(recipe, ckpt_path: str, run_dir=None) -> tuple[Localizer, object, object]:
     """The recipe's localizer, online: its geometric stage's config (``go.mode=online`` on
     GTSAM whatever the recipe's mode), fitted on the recipe's training data, and the learner from
-    ``ckpt_path``; also the data module (to read files as training did). ``run_dir``: the recipe
-    run's folder, for a ``{run_dir}`` in its overrides."""
+    ``ckpt_path``; also the data module (to read files as training did) and the checkpoint's
+    module (to export). ``run_dir``: the recipe run's folder, for a ``{run_dir}`` in its
+    overrides."""
     from uloc.tasks.baseline import geometry, go_config
     from uloc.tasks.run import _compose
     from uloc.tasks.test import load_module
@@ -149,7 +151,7 @@ def from_recipe(recipe, ckpt_path: str, run_dir=None) -> tuple[Localizer, object
     cfg = _compose("baseline", overrides)
     go_cfg = go_config(cfg.go)
     g = geometry(cfg, go_cfg)
-    ckpt, module = load_module(ckpt_path)
+    _, module = load_module(ckpt_path)
     dm = g.dm
     if g.which != "surveyed":
         raise ULocError(f"recipe={recipe.name}: the online localizer takes surveyed anchors (anchors=surveyed)")
@@ -159,11 +161,9 @@ def from_recipe(recipe, ckpt_path: str, run_dir=None) -> tuple[Localizer, object
     if int(module.hparams.input_dim) != want:
         raise ULocError(f"ckpt_path {ckpt_path}: the learner takes {module.hparams.input_dim} inputs, the recipe's "
                         f"data gives {want} (check data.tags / data.features)")
-    train_t = [s.t for s in dm.load_sequences("train")]
-    dt = float(np.median(np.concatenate([np.diff(t) for t in train_t]))) if train_t else 0.05
-    loc = Localizer(_learner(module), layout, g.site.anchors, g.site.T_G_L, g.go_cfg, g.model, g.place, g.ground, dt)
+    loc = Localizer(_learner(module), layout, g.site, g.go_cfg, g.model, g.place, g.ground, g.dt_typical or 0.05)
     loc.recipe_name = str(recipe.name)
-    return loc, dm
+    return loc, dm, module
 
 
 def save_bundle(loc: Localizer, folder: Path, module) -> Path:
@@ -173,8 +173,8 @@ def save_bundle(loc: Localizer, folder: Path, module) -> Path:
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     export_module(module, loc.layout.seq_len, folder / "learner.pt2", "export")
-    site = {"anchors": {f"anchor_{a}": [float(v) for v in p] for a, p in enumerate(loc.anchors)},
-            "T_G_L": [[float(v) for v in row] for row in loc.T_G_L]}
+    site = {"anchors": {f"anchor_{a}": [float(v) for v in p] for a, p in enumerate(loc.site.anchors)},
+            "T_G_L": [[float(v) for v in row] for row in loc.site.T_G_L]}
     (folder / "site.yaml").write_text(yaml.safe_dump(site, sort_keys=False))
     arrays = {}
     if loc.range_model is not None:
@@ -239,7 +239,7 @@ def load_bundle(folder) -> Localizer:
             ground = GroundMap(np.c_[gz["xy"], gz["z"]], float(gz["max_distance"]), directions=directions)
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise ULocError(f"bundle {folder}: range models or prior map unreadable ({str(exc).splitlines()[0]})") from None
-    loc = Localizer(learner, layout, site.anchors, site.T_G_L, go_cfg, model, place, ground, float(meta["dt_typical"]))
+    loc = Localizer(learner, layout, site, go_cfg, model, place, ground, float(meta["dt_typical"]))
     loc.recipe_name = meta.get("recipe")
     return loc
 
@@ -249,9 +249,10 @@ def check_site(loc: Localizer, site_path) -> None:
     from uloc.evaluation.site import load_site
 
     site = load_site(site_path)
-    if site.anchors.shape != loc.anchors.shape:
-        raise ULocError(f"site {site_path}: {len(site.anchors)} anchors, the localizer's site has {len(loc.anchors)}")
-    moved = np.linalg.norm(site.anchors - loc.anchors, axis=1)
+    if site.anchors.shape != loc.site.anchors.shape:
+        raise ULocError(f"site {site_path}: {len(site.anchors)} anchors, the localizer's site has "
+                        f"{len(loc.site.anchors)}")
+    moved = np.linalg.norm(site.anchors - loc.site.anchors, axis=1)
     if (moved > 0.01).any():
         a = int(np.argmax(moved))
         raise ULocError(f"site {site_path}: anchor {a} is {moved[a]:.2f} m from the localizer's (another site, or "
@@ -267,8 +268,8 @@ def site_of(path) -> Path | None:
 def check_file(loc: Localizer, seq, path) -> None:
     """The file's layout against the localizer's: one-line errors naming the file."""
     A = seq.ranges.shape[2]
-    if A != loc.layout.n_anchors or A != len(loc.anchors):
-        raise ULocError(f"input {path}: {A} anchors per tag, the localizer's site has {len(loc.anchors)} "
+    if A != loc.layout.n_anchors:
+        raise ULocError(f"input {path}: {A} anchors per tag, the localizer's site has {loc.layout.n_anchors} "
                         "(a file of another site?)")
     if seq.ranges.shape[1] <= max(loc.layout.tag_index):
         raise ULocError(f"input {path}: {seq.ranges.shape[1]} tag(s), the localizer reads tags {loc.layout.tag_index}")

@@ -154,7 +154,7 @@ def _predict_localizer(cfg: DictConfig) -> tuple[dict[str, float], dict]:
     else:
         if cfg.get("ckpt_path") is None:
             raise ULocError(f"predict recipe={cfg.recipe.name}: needs ckpt_path=<the learner's checkpoint>")
-        loc, dm = localizer.from_recipe(cfg.recipe, str(cfg.ckpt_path), cfg.get("recipe_dir"))
+        loc, dm, _ = localizer.from_recipe(cfg.recipe, str(cfg.ckpt_path), cfg.get("recipe_dir"))
         source = f"recipe={cfg.recipe.name}"
     path = Path(str(cfg.input))
     if not path.is_file():
