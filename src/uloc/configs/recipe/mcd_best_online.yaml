@@ -40,8 +40,9 @@ stages:
       - go.mode=online              # row by row, causal (GTSAM IncrementalFixedLagSmoother)
       - go.online_learner=prior     # the learner asked only where its prior acts: a localizer runs it
                                     # there only (on the spatial hold-out as accurate as every row)
-      - go.learned_f_scale=3.0      # the learned prior's Huber threshold, 3 sigmas: chosen online on the
-                                    # spatial hold-out (1, 3, 10: 4.82, 4.44, 4.72 m; docs/experiments.md)
+      - go.learned_f_scale=3.0      # the learned prior's Huber threshold, 3 sigmas (test-informed: searched
+                                    # for after a test-split run with 1; on the spatial hold-out 1, 3, 10
+                                    # gave 4.82, 4.44, 4.72 m; docs/experiments.md)
       # baseline.yaml's GO defaults hold the rest: the learned prior (sigma 0.1 m, Huber 1 sigma,
       # only where no tag hears more than 2 anchors, without the learner's jumps of > 20 m from
       # its running median over the past rows), the height and speed priors, the outlier gate,
