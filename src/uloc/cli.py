@@ -21,6 +21,8 @@ from uloc.errors import ULocError
 VERBS = {
     "run": ("uloc.tasks.run", "run",
             "a recipe (learner, geometry, ...) as one estimator: run recipe=mcd_best seed=0"),
+    "cv": ("uloc.tasks.cv", "cv",
+           "a recipe cross-validated by sequence: cv recipe=mcd_best folds=loso seeds=[0,1,2]"),
     "fit": ("uloc.tasks.fit", "fit", "train a model, then test its best checkpoint"),
     "test": ("uloc.tasks.test", "test", "score a checkpoint: test ckpt_path=<file.ckpt>"),
     "baseline": ("uloc.tasks.baseline", "baseline",

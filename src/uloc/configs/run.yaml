@@ -19,6 +19,15 @@ experiment_name: ${recipe.experiment_name}
 # per stage name, a finished run folder of that stage to reuse instead of running it, e.g.
 # +reuse.learner=outputs/run/<time>_mcd_best_s0/learner
 reuse: {}
+# one fold of a cross-validation (set by `python -m uloc cv`, uloc.tasks.cv): the folds of
+# `scheme` (loso | a number of folds) over `sequences`, this run being fold `index`; every stage
+# then trains on the fold's training sequences and is scored on its held-out ones
+fold:
+  scheme: loso
+  sequences: []
+  index: null
+  cv_id: null           # the cv's id and MLflow run: this run is tagged with it, and its child
+  parent_run_id: null
 
 hydra:
   run:

@@ -19,6 +19,7 @@ import yaml
 
 from uloc.data.mcd import MCDDataModule
 from uloc.data.readers import write_mcd_rows
+from uloc.errors import ULocError
 
 log = logging.getLogger(__name__)
 
@@ -128,13 +129,21 @@ class SimDataModule(MCDDataModule):
         test_rows: int = 600,
         sim_seed: int = 0,
         sim: dict | None = None,
+        train: list[str] | None = None,
+        test: list[str] | None = None,
         **kwargs,
     ):
-        train = [f"sim_train_{i}" for i in range(int(n_train))]
-        test = [f"sim_test_{i}" for i in range(int(n_test))]
+        made_train = [f"sim_train_{i}" for i in range(int(n_train))]
+        made_test = [f"sim_test_{i}" for i in range(int(n_test))]
+        sizes = {**{n: int(train_rows) for n in made_train}, **{n: int(test_rows) for n in made_test}}
+        for role, given in (("train", train), ("test", test)):  # a split of the simulated sequences (cv)
+            unknown = [n for n in given or [] if n not in sizes]
+            if unknown:
+                raise ULocError(f"data.{role}: {unknown[0]} is not a simulated sequence ({', '.join(sizes)})")
         kwargs.setdefault("on_missing", "error")
-        super().__init__(root=root, train=train, test=test, subdir="sim", **kwargs)
-        self.sizes = {**{n: int(train_rows) for n in train}, **{n: int(test_rows) for n in test}}
+        super().__init__(root=root, train=made_train if train is None else list(train),
+                         test=made_test if test is None else list(test), subdir="sim", **kwargs)
+        self.sizes = sizes
         self.sim_seed = int(sim_seed)
         self.sim_cfg = SimConfig(**(sim or {}))
 

@@ -18,6 +18,10 @@ same ``hydra.run.dir`` resumes a recipe without re-training; a ``fit`` stage sto
 resumes from its ``checkpoints/last.ckpt``; ``+reuse.<stage>=<folder>`` takes a finished stage
 from another run folder; ``recipe.stages.<stage>.ckpt_path=<file.ckpt>`` tests a trained learner
 instead of fitting it.
+
+``fold.*`` (set by ``cv``, :mod:`uloc.tasks.cv`) makes the run one fold of a cross-validation:
+every stage trains on the fold's training sequences and is scored on its held-out ones. The run
+folder records the recipe's hash (``recipe.json``) and refuses to resume stages of another.
 """
 
 from __future__ import annotations
@@ -32,7 +36,8 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf, open_dict
 
-from uloc.errors import ULocError
+from uloc.errors import ULocError, read_json
+from uloc.evaluation.cv import make_folds, recipe_hash
 from uloc.mlflow_store import prepare_mlflow_store
 from uloc.tasks import builders, reporting, resources, tracking
 
@@ -215,8 +220,45 @@ def _stage_overrides(cfg, stage: str, spec: dict, folder: Path, run_dir: Path, o
     if task == "fit" and last.is_file():
         own.append(f"ckpt_path={last}")
         print(f"[uloc] stage {stage}: resuming from {last}", flush=True)
+    own += fold_overrides(cfg)
     own += [f"seed={int(cfg.seed)}", f"experiment_name={experiment}", f"logger={_logger_choice(cfg)}"]
     return task, own
+
+
+def current_fold(cfg) -> dict | None:
+    """This run's fold (``{"index", "test", "train", "scheme"}``) when ``fold.index`` is set, else None."""
+    node = cfg.get("fold")
+    if node is None or node.get("index") is None:
+        return None
+    scheme = node.get("scheme")
+    scheme = int(scheme) if isinstance(scheme, int) or str(scheme).isdigit() else str(scheme)
+    folds = make_folds(scheme, [str(s) for s in node.get("sequences") or []])
+    index = node.index
+    if isinstance(index, bool) or not isinstance(index, int) or not 0 <= index < len(folds):
+        raise ULocError(f"fold.index={index}: a fold from 0 to {len(folds) - 1}")
+    return {"index": index, "scheme": scheme, **folds[index]}
+
+
+def fold_overrides(cfg) -> list[str]:
+    """The data split of this run's fold, as overrides of every stage (none outside a fold):
+    validation stays the data config's own (the last part of each training sequence)."""
+    fold = current_fold(cfg)
+    if fold is None:
+        return []
+    return [f"data.train=[{','.join(fold['train'])}]", f"data.test=[{','.join(fold['test'])}]", "data.val=[]"]
+
+
+def _claim(run_dir: Path, name: str, digest: str) -> None:
+    """Mark ``run_dir`` as a run of the recipe with hash ``digest``; refuse one of another recipe."""
+    path = run_dir / "recipe.json"
+    if path.is_file():
+        held = read_json(path, "recipe.json", "unreadable")
+        if not isinstance(held, dict) or held.get("hash") != digest:
+            raise ULocError(f"{path}: this run folder holds stages of recipe {held.get('name') if isinstance(held, dict) else '?'} "
+                            f"(hash {held.get('hash') if isinstance(held, dict) else '?'}), not of {name} as now resolved "
+                            f"(hash {digest}): choose another hydra.run.dir")
+        return
+    path.write_text(json.dumps({"name": name, "hash": digest}) + "\n")
 
 
 def _stage_command(task: str, overrides: list[str]) -> str:
@@ -234,12 +276,20 @@ def run(cfg: DictConfig) -> tuple[dict[str, float], dict]:
     experiment = str(cfg.get("experiment_name") or "uloc")
     reuse = _reuse(cfg, stages)
     run_dir = reporting.output_dir(cfg)
+    digest = recipe_hash(builders.plain(recipe))
+    _claim(run_dir, name, digest)
     from uloc.evaluation.aggregate import current_sweep_id
 
-    tags = {"task": "run", "recipe": name, "model": name, "seed": str(cfg.seed)}
+    tags = {"task": "run", "recipe": name, "model": name, "seed": str(cfg.seed), "recipe_hash": digest}
     sweep = current_sweep_id()
     if sweep:
         tags["sweep"] = sweep
+    fold = current_fold(cfg)
+    if fold is not None:  # one fold of a cv: a child of the cv's run, out of report's tables
+        tags.update({"uloc.cv_fold": str(fold["index"]), "cv": str(cfg.fold.get("cv_id") or ""),
+                     "fold_test": ",".join(fold["test"])})
+        if cfg.fold.get("parent_run_id"):
+            tags["mlflow.parentRunId"] = str(cfg.fold.parent_run_id)
     parent = ParentRun(cfg, experiment, tags)
     outputs: dict[str, Path] = {}
     summary: dict[str, dict] = {}
@@ -271,7 +321,7 @@ def run(cfg: DictConfig) -> tuple[dict[str, float], dict]:
             if final_dir != run_dir:
                 shutil.copyfile(final_dir / f, run_dir / f)
             files.append(run_dir / f)
-        info = _write_run_info(cfg, run_dir, name, stages, summary, outputs, parent)
+        info = _write_run_info(cfg, run_dir, name, stages, summary, outputs, parent, digest, fold)
         files.append(info)
         child_tags = _final_tags(final_dir)
         parent.log(metrics, _params(cfg), {**child_tags, "final_stage": final}, files)
@@ -314,17 +364,21 @@ def _params(cfg: DictConfig) -> dict[str, str]:
     return {k: v for k, v in tracking.flatten(builders.plain(cfg)).items() if not k.startswith(tracking.NOT_PARAMS)}
 
 
-def _write_run_info(cfg, run_dir: Path, name: str, stages: dict, summary: dict, outputs: dict, parent) -> Path:
+def _write_run_info(cfg, run_dir: Path, name: str, stages: dict, summary: dict, outputs: dict, parent,
+                    digest: str, fold: dict | None) -> Path:
     """run.json of the recipe: record's fields (command, code, machine, ...) plus each stage's
-    folder, task, seconds (or the folder it reused) and the resolved recipe."""
+    folder, task, seconds (or the folder it reused), the resolved recipe and its hash, and the
+    fold of a cv."""
     from uloc.tasks.record import write_run_info
 
     path = write_run_info(run_dir, cfg)
     info = json.loads(path.read_text())
     if parent.run_id:
         info["mlflow"] = {"run_id": parent.run_id, "experiment": parent.experiment, "tracking_uri": parent.uri}
-    info["recipe"] = {"name": name, "config": builders.plain(cfg.recipe),
+    info["recipe"] = {"name": name, "hash": digest, "config": builders.plain(cfg.recipe),
                       "stages": {s: {**summary.get(s, {}), "folder": str(outputs.get(s, ""))} for s in stages}}
+    if fold is not None:
+        info["fold"] = fold
     path.write_text(json.dumps(info, indent=1) + "\n")
     return path
 

@@ -8,6 +8,11 @@ train_rows: 1200
 test_rows: 600
 sim_seed: 0
 sim: {}                   # SimConfig fields, e.g. +data.sim.noise_std=0.2 +data.sim.max_range=50
+# the split among the simulated sequences (null: sim_train_* to train, sim_test_* to test), e.g.
+# for cross-validation over all of them
+train: null
+test: null
+val: []
 label_source: slamprior
 tags: both
 features: ranges
