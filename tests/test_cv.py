@@ -177,7 +177,7 @@ def test_cv_runs_every_fold_of_a_frozen_recipe(tmp_path):
     runs = client.search_runs([client.get_experiment_by_name("uloc-demo").experiment_id])
     (parent,) = [r for r in runs if r.data.tags.get("task") == "cv"]
     folds = [r for r in runs if r.data.tags.get("mlflow.parentRunId") == parent.info.run_id]
-    assert sorted(r.data.tags["uloc.cv_fold"] for r in folds) == ["0", "1"]
+    assert sorted(r.data.tags["uloc.part"] for r in folds) == ["fold0", "fold1"]
     # a fold run recorded with another recipe's hash: the cv refuses to mix them
     from uloc.tasks.cv import _gather
 

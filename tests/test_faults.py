@@ -73,3 +73,37 @@ def test_perturb_writes_a_file_the_readers_take_and_refuses_bad_faults(tmp_path,
         assert res.returncode == 1 and message in res.stderr.strip().splitlines()[-1], (faults, res.stderr[-500:])
     with pytest.raises(ULocError, match="kind=swap: anchors must be two different"):
         Fault.parse({"kind": "swap", "anchors": [2, 2]}, 10)
+
+
+@pytest.mark.slow
+def test_robustness_scores_a_recipe_under_each_fault(tmp_path):
+    """robustness of demo_sim (shrunk) under a dead anchor, a 1 m bias and 30 % dropout: the
+    learner trained once (in the clean scenario) and tested on the faulty copies, every score
+    finite, the table and plot written, the faulty test files differing from the clean ones
+    exactly where the fault says, the training files shared."""
+    from conftest import compose_cfg
+
+    from test_run import TINY
+    from uloc.tasks.robustness import robustness
+
+    out = tmp_path / "rob"
+    cfg = compose_cfg(tmp_path, ["recipe=demo_sim", *TINY, "grid.dead=[0]", "grid.bias=[1.0]", "grid.bias_anchors=[1]",
+                                 "grid.dropout=[0.3]", "grid.nlos=[]"], "robustness")
+    cfg.paths.output_dir = str(out)
+    _, objects = robustness(cfg)
+    table = objects["table"]
+    assert set(table.scenario) == {"clean", "dead_a0", "bias_a1_1m", "dropout_0.3"}
+    assert set(table.estimator) == {"demo_sim", "learner alone"}
+    assert np.isfinite(table.rmse).all() and (table[table.scenario == "clean"].ratio == 1).all()
+    assert (out / "robustness.png").is_file() and "| dead_a0 |" in (out / "robustness.md").read_text()
+    assert not (out / "runs" / "dead_a0" / "learner" / "checkpoints").exists()  # tested, not trained again
+    clean = read_mcd_csv(next((out / "data" / "clean").rglob("slamprior/sim_test_0_packed.csv")))
+    dead = read_mcd_csv(next((out / "data" / "dead_a0").rglob("slamprior/sim_test_0_packed.csv")))
+    biased = read_mcd_csv(next((out / "data" / "bias_a1_1m").rglob("slamprior/sim_test_0_packed.csv")))
+    assert (clean.ranges[..., 0] > 0).any() and not (dead.ranges[..., 0] > 0).any()
+    heard = clean.ranges[..., 1] > 0
+    np.testing.assert_allclose(biased.ranges[..., 1][heard], clean.ranges[..., 1][heard] + 1.0, atol=1e-5)
+    np.testing.assert_array_equal(biased.ranges[..., 2:], clean.ranges[..., 2:])
+    assert next((out / "data" / "dead_a0").rglob("slamprior/sim_train_0_packed.csv")).is_symlink()
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["robustness/failed"] == 0 and metrics["robustness/nonfinite"] == 0

@@ -40,6 +40,9 @@ VERBS = {
     "perturb": ("uloc.tasks.perturb", "perturb",
                 "a packed CSV with anchor and radio faults injected: perturb input=<csv> out=<csv> "
                 "'faults=[{kind: dead, anchor: 3}]'"),
+    "robustness": ("uloc.tasks.robustness", "robustness",
+                   "a recipe under a grid of anchor faults (dead, bias, dropout, NLOS): robustness recipe=<name> "
+                   "recipe.stages.learner.ckpt_path=<ckpt>"),
     "ingest": ("uloc.tasks.ingest", "ingest_task",
                "ROS bags -> packed CSV: ingest bag=<file|folder> poses=<pose file> out=<csv>"),
     "aggregate": ("uloc.tasks.aggregate", "aggregate_task",

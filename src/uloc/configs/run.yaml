@@ -26,8 +26,16 @@ fold:
   scheme: loso
   sequences: []
   index: null
-  cv_id: null           # the cv's id and MLflow run: this run is tagged with it, and its child
-  parent_run_id: null
+# every stage's data folder (data.root; a tested checkpoint's data_root), e.g. a copy of the data
+# with faults injected into the test files (robustness); null: each stage's own
+data_root: null
+# this run as one part of a cv or robustness run (set by them): tagged uloc.part_of=<kind>:<id>
+# and uloc.part=<label>, a child of their MLflow run, left out of report's tables
+within:
+  kind: null
+  id: null
+  label: null
+  run_id: null
 
 hydra:
   run:

@@ -12,6 +12,9 @@ task_name: test
 seed: 0
 experiment_name: uloc
 ckpt_path: ???
+# with the checkpoint's stored data config: read the data from this folder instead (null: its own,
+# re-resolved against ULOC_DATA_DIR)
+data_root: null
 
 hydra:
   run:

@@ -53,7 +53,7 @@ def find_runs(client: mlflow.MlflowClient, experiment: str | list[str], filters:
               seeds: list[int] | None = None) -> list:
     """FINISHED ``fit``, ``baseline``, ``fuse`` and ``run`` (recipe) runs matching the tag filters,
     less a recipe's stages (tagged ``uloc.stage``: the recipe's own run stands for them) and the
-    folds of a cross-validation (``uloc.cv_fold``); per group
+    parts of a cross-validation or robustness run (``uloc.part_of``); per group
     and seed, the latest run."""
     names = [experiment] if isinstance(experiment, str) else list(experiment)
     ids = [e.experiment_id for e in map(client.get_experiment_by_name, names) if e is not None]
@@ -70,8 +70,8 @@ def find_runs(client: mlflow.MlflowClient, experiment: str | list[str], filters:
     runs.sort(key=lambda r: r.info.start_time, reverse=True)
     latest = {}
     for run in runs:
-        if "uloc.stage" in run.data.tags or "uloc.cv_fold" in run.data.tags:
-            continue  # a recipe's stage, or one fold of a cv: the recipe's run / the cv's stands for it
+        if "uloc.stage" in run.data.tags or "uloc.part_of" in run.data.tags:
+            continue  # a recipe's stage, or a part of a cv / robustness run: that run stands for it
         key = (*(run.data.tags.get(t, "") for t in GROUP_TAGS), run.data.tags.get("seed", ""))
         if key not in latest and (seeds is None or int(run.data.tags.get("seed", -1)) in seeds):
             latest[key] = run

@@ -141,11 +141,12 @@ def _launch(cfg, out: Path, name: str, digest: str, scheme, sequences: list[str]
     command = [sys.executable, "-m", "uloc", "run", "-m", f"hydra.searchpath=[file://{out / 'configs'}]",
                "recipe=frozen", f"seed={','.join(map(str, seeds))}", f"fold.scheme={scheme}",
                f"fold.sequences=[{','.join(sequences)}]", f"fold.index={','.join(map(str, range(n_folds)))}",
-               f"fold.cv_id={cv_id}", f"hydra.sweep.dir={out / 'folds'}", "hydra.sweep.subdir=fold${fold.index}_s${seed}",
+               "within.kind=cv", f"within.id={cv_id}", "within.label=fold${fold.index}",
+               f"hydra.sweep.dir={out / 'folds'}", "hydra.sweep.subdir=fold${fold.index}_s${seed}",
                "~hydra.callbacks.aggregate_seeds", f"logger={_logger_choice(cfg)}",
                f"experiment_name={cfg.experiment_name}"]
     if parent_id:
-        command.append(f"fold.parent_run_id={parent_id}")
+        command.append(f"within.run_id={parent_id}")
     lcfg = (cfg.get("logger") or {}).get("mlflow")
     if lcfg is not None:
         command.append(f"logger.mlflow.tracking_uri={lcfg.tracking_uri}")

@@ -20,7 +20,9 @@ from another run folder; ``recipe.stages.<stage>.ckpt_path=<file.ckpt>`` tests a
 instead of fitting it.
 
 ``fold.*`` (set by ``cv``, :mod:`uloc.tasks.cv`) makes the run one fold of a cross-validation:
-every stage trains on the fold's training sequences and is scored on its held-out ones. The run
+every stage trains on the fold's training sequences and is scored on its held-out ones;
+``data_root=<folder>`` makes every stage read its data from that folder (``robustness``: perturbed
+test files); ``within.*`` makes the run a part of a cv or robustness run in MLflow. The run
 folder records the recipe's hash (``recipe.json``) and refuses to resume stages of another.
 """
 
@@ -208,8 +210,11 @@ def _stage_overrides(cfg, stage: str, spec: dict, folder: Path, run_dir: Path, o
     experiment, logger and the stage's folder."""
     task = spec["task"]
     own = [o.replace("{run_dir}", str(run_dir)) for o in spec["overrides"] + spec["extra"]]
+    root = cfg.get("data_root")
     if spec["ckpt_path"] is not None:  # a trained learner: test its checkpoint instead of fitting
-        task, own = "test", [f"ckpt_path={spec['ckpt_path']}"]
+        task, own = "test", [f"ckpt_path={spec['ckpt_path']}"] + ([f"data_root={root}"] if root else [])
+    elif root:  # every stage reads this data folder (e.g. perturbed copies of the test files)
+        own.append(f"data.root={root}")
     for option, ref in spec["inputs"].items():
         ref = str(ref)
         source = ref.removesuffix(".checkpoint")
@@ -285,11 +290,13 @@ def run(cfg: DictConfig) -> tuple[dict[str, float], dict]:
     if sweep:
         tags["sweep"] = sweep
     fold = current_fold(cfg)
-    if fold is not None:  # one fold of a cv: a child of the cv's run, out of report's tables
-        tags.update({"uloc.cv_fold": str(fold["index"]), "cv": str(cfg.fold.get("cv_id") or ""),
-                     "fold_test": ",".join(fold["test"])})
-        if cfg.fold.get("parent_run_id"):
-            tags["mlflow.parentRunId"] = str(cfg.fold.parent_run_id)
+    if fold is not None:
+        tags["fold_test"] = ",".join(fold["test"])
+    within = cfg.get("within") or {}
+    if within.get("kind"):  # one part of a cv or robustness run: its child, out of report's tables
+        tags.update({"uloc.part_of": f"{within.kind}:{within.get('id') or ''}", "uloc.part": str(within.get("label"))})
+        if within.get("run_id"):
+            tags["mlflow.parentRunId"] = str(within.run_id)
     parent = ParentRun(cfg, experiment, tags)
     outputs: dict[str, Path] = {}
     summary: dict[str, dict] = {}

@@ -15,13 +15,16 @@ from uloc.tasks.fit import test_model
 
 def data_config(cfg: DictConfig, ckpt: dict) -> DictConfig:
     """The data config: ``cfg.data`` when given, else the one stored in the checkpoint,
-    re-resolved against this run's ``paths`` (so ULOC_DATA_DIR applies)."""
+    re-resolved against this run's ``paths`` (so ULOC_DATA_DIR applies), read from
+    ``cfg.data_root`` where that is set."""
     if cfg.get("data") is not None:
         return cfg.data
     stored = ckpt.get("uloc_config") or {}
     if "data" not in stored:
         raise ULocError(f"ckpt_path {cfg.ckpt_path}: no data config stored, pass data=<name>")
     merged = OmegaConf.create({"paths": builders.plain(cfg.paths), "data": stored["data"]})
+    if cfg.get("data_root"):
+        merged.data.root = str(cfg.data_root)
     return merged.data
 
 
