@@ -6,7 +6,8 @@ positions in metres out), the power range model corrects the row's ranges and gi
 sigmas, and :class:`~uloc.baselines.online.OnlineGO` adds the row to GTSAM's fixed-lag smoother
 (the place model's sigma from the place the row is predicted at). The row's position comes back
 at once (causal), in the labels' frame, with a health record: anchors heard, whether the estimate
-rests on the ranges or on the learner, the smoother's restarts.
+rests on the ranges or on the learner, the smoother's restarts, and the anchors that look dead or
+biased now (:class:`~uloc.baselines.health.AnchorMonitor`, e.g. ``3:bias+0.98;7:dead``).
 
 Built in process from a recipe (:func:`from_recipe`: the recipe's geometric stage fitted on its
 training data, the learner from a checkpoint) or loaded from a bundle (:func:`load_bundle`) that
@@ -31,6 +32,7 @@ import yaml
 from omegaconf import OmegaConf
 
 from uloc.baselines.go import GOConfig, GroundMap
+from uloc.baselines.health import AnchorMonitor
 from uloc.baselines.online import OnlineGO
 from uloc.baselines.ranging import PlaceModel, RangeModel
 from uloc.errors import ULocError
@@ -71,6 +73,7 @@ class Localizer:
         self.window: deque = deque(maxlen=self.layout.seq_len)
         self.online = OnlineGO(self.site.anchors, self.go_cfg, len(self.layout.tag_index), ground=self.ground,
                                dt_typical=self.dt_typical, place=self.place)
+        self.monitor = AnchorMonitor(self.site.anchors, self.place)
 
     # -- frames -------------------------------------------------------------------------
     def _to_g(self, p):
@@ -109,7 +112,9 @@ class Localizer:
         heard = int((ranges > 0).sum(axis=-1).max())
         few = self.go_cfg.learned_max_anchors is None or heard <= self.go_cfg.learned_max_anchors
         source = "ranges" if heard >= 3 else "learner" if (any(asked) and few) else "motion"
-        health = {"anchors_heard": heard, "source": source, "restarted": int(self.online.restarts > restarts)}
+        self.monitor.update(float(t), ranges, est)
+        health = {"anchors_heard": heard, "source": source, "restarted": int(self.online.restarts > restarts),
+                  "flagged": AnchorMonitor.describe(self.monitor.flags())}
         return self._to_label(est), health
 
 

@@ -172,7 +172,7 @@ def _predict_localizer(cfg: DictConfig) -> tuple[dict[str, float], dict]:
     frame.update({f"pred_pt{k}{ax}": flat[:, 3 * k + j] for k in range(n) for j, ax in enumerate("xyz")})
     if n > 1:
         frame.update({f"pred_mid{ax}": pos[:, :, j].mean(1) for j, ax in enumerate("xyz")})
-    for key in ("anchors_heard", "source", "restarted"):
+    for key in ("anchors_heard", "source", "restarted", "flagged"):
         frame[key] = [h[key] for h in health]
     out = Path(str(cfg.out)) if cfg.get("out") else reporting.output_dir(cfg) / "predictions.csv"
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -184,6 +184,19 @@ def _predict_localizer(cfg: DictConfig) -> tuple[dict[str, float], dict]:
     print(f"[uloc] {source}: {len(seq):,} rows of {path.name} one at a time -> {out}", flush=True)
     print(f"[uloc] per-row latency (learner + GO online): median {metrics['predict/step_ms_median']:.2f} ms, "
           f"p99 {metrics['predict/step_ms_p99']:.2f} ms ({torch.get_num_threads()} threads)")
+    first: dict[int, tuple[float, str]] = {}  # anchor -> (s from the start, what) when first flagged
+    for t, h in zip(seq.t, health, strict=True):
+        for item in filter(None, h["flagged"].split(";")):
+            a, what = item.split(":")
+            first.setdefault(int(a), (float(t - seq.t[0]), what))
+    metrics["predict/flagged_anchors"] = float(len(first))
+    if first:
+        bias = loc.monitor.bias()
+        print("[uloc] anchors flagged (first at; bias estimate at the end): " + ", ".join(
+            f"{a} {what.rstrip('+-.0123456789')} at {t:.0f} s" + (f" ({bias[a]:+.2f} m)" if np.isfinite(bias[a]) else "")
+            for a, (t, what) in sorted(first.items())), flush=True)
+    else:
+        print("[uloc] no anchor flagged as dead or biased", flush=True)
     labels = seq.pos[:, list(loc.layout.tag_index)]
     if np.isfinite(labels).all() and np.abs(labels).sum() > 0:  # the file's own labels (frame of its labels)
         err = pos.mean(1) - labels.mean(1)

@@ -1,0 +1,110 @@
+"""Anchor health online (uloc.baselines.health): a biased anchor flagged with its bias, a dead
+one flagged, nothing flagged on clean data; the online GO estimate stays finite under every
+fault class."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from test_baselines import rmse_mid, simulate
+from uloc.baselines import gtsam_backend
+from uloc.baselines.go import GOConfig, GroundMap
+from uloc.baselines.health import AnchorMonitor
+from uloc.baselines.online import OnlineGO
+from uloc.baselines.ranging import PlaceModel
+from uloc.data.faults import Fault, apply
+from uloc.data.readers import Sequence
+
+pytestmark = pytest.mark.skipif(not gtsam_backend.available(), reason="gtsam not installed")
+# the recipes' online GO: speed and height priors (the ground map from the same drive, as if trained on it)
+CFG = GOConfig.plain(sigma_speed=0.5, sigma_height=0.5, outlier_gate=10.0, motion_dt="time", mode="online")
+ROWS = 1200  # 60 s at 50 ms
+
+
+@pytest.fixture(scope="module")
+def drive():
+    _, anchors, t, pos, ranges = simulate(nlos=0.05, rows=ROWS, seed=6)
+    heard = (ranges > 0).any(1)
+    # the place model's table of where each anchor was heard: the same drive, as if trained on it
+    cells = {}
+    for i in range(len(t)):
+        ix, iy = (int(np.floor(v / 10.0)) for v in pos[i].mean(0)[:2])
+        for a in np.flatnonzero(heard[i]):
+            cells[(ix, iy, int(a))] = cells.get((ix, iy, int(a)), 0) + 1
+    keys = [k for k, n in cells.items() if n >= 20]
+    place = PlaceModel(10.0, pd.Series(np.ones(len(keys)), index=pd.MultiIndex.from_tuples(keys)), 1.0)
+    return anchors, t, pos, ranges, place, GroundMap(pos.reshape(-1, 3))
+
+
+def faulty(drive, *faults):
+    anchors, t, pos, ranges, *_ = drive
+    seq = Sequence(name="s", t=t, pos=pos, ranges=ranges, power=None)
+    out, _ = apply(seq, [Fault.parse(f, len(anchors)) for f in faults], seed=1)
+    return out.ranges
+
+
+def monitor_run(drive, ranges):
+    """(estimates, the flags at each row, the monitor) of online GO plus the monitor."""
+    anchors, t, _, _, place, ground = drive
+    online = OnlineGO(anchors, CFG, 2, ground=ground)
+    mon = AnchorMonitor(anchors, place)
+    est, flags = [], []
+    for i in range(len(t)):
+        e = online.update(t[i], ranges[i])
+        mon.update(t[i], ranges[i], e)
+        est.append(e)
+        flags.append(mon.flags())
+    return np.stack(est), flags, mon
+
+
+def first_flagged(flags, t, anchor, what):
+    hits = [t[i] - t[0] for i, f in enumerate(flags) if f.get(anchor, "").startswith(what)]
+    return hits[0] if hits else None
+
+
+def busiest(ranges):
+    return int(np.argmax((ranges > 0).sum(axis=(0, 1))))
+
+
+@pytest.fixture(scope="module")
+def clean(drive):
+    return monitor_run(drive, drive[3])
+
+
+def test_clean_data_flags_no_anchor(drive, clean):
+    est, flags, _ = clean
+    assert not any(flags), [f for f in flags if f][:3]
+    assert rmse_mid(est, drive[2]) < 0.5
+
+
+@pytest.mark.parametrize("meters", [1.0, -1.0])
+def test_a_biased_anchor_is_flagged_within_30_s_with_its_bias(drive, meters):
+    a = busiest(drive[3])
+    est, flags, mon = monitor_run(drive, faulty(drive, {"kind": "bias", "anchor": a, "meters": meters}))
+    when = first_flagged(flags, drive[1], a, "bias")
+    assert when is not None and when <= 30.0, when
+    assert abs(mon.bias()[a] - meters) <= 0.2, mon.bias()[a]
+    assert set().union(*flags) == {a}  # no other anchor flagged
+    assert np.isfinite(est).all()
+
+
+def test_a_dead_anchor_is_flagged(drive):
+    a = busiest(drive[3])
+    est, flags, _ = monitor_run(drive, faulty(drive, {"kind": "dead", "anchor": a, "start": 20.0}))
+    when = first_flagged(flags, drive[1], a, "dead")
+    assert when is not None and 20.0 < when <= 20.0 + 30.0, when
+    assert first_flagged(flags, drive[1], a, "dead") is not None and not any(f.get(a) for f in flags[:390])
+    assert np.isfinite(est).all()
+
+
+@pytest.mark.parametrize("fault", [{"kind": "dropout", "rate": 0.3}, {"kind": "nlos", "rate": 6.0, "meters": 5.0},
+                                   {"kind": "scale", "anchor": 2, "factor": 1.01}, {"kind": "swap", "anchors": [2, 3]}])
+def test_every_fault_class_leaves_a_finite_estimate(drive, clean, fault):
+    """The online estimate under the other fault classes: finite at every row, and within 2x
+    the clean run (+0.5 m) for 30 % dropout."""
+    est, _, _ = monitor_run(drive, faulty(drive, fault))
+    assert np.isfinite(est).all()
+    if fault["kind"] == "dropout":
+        assert rmse_mid(est, drive[2]) <= 2 * rmse_mid(clean[0], drive[2]) + 0.5
