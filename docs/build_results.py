@@ -55,6 +55,7 @@ GROUPS = {
     "run_best": (["results/2026-12-20/mcd_best_seed*.json"], None),
     "run_go": (["results/2026-12-20/recipe_go_seed*.json"], None),
     "run_online": (["results/2026-12-20/mcd_best_online_seed*.json"], None),
+    "cv_go": (["results/2026-12-21/cv_go_seed*.json"], None),
     "ronet_cosine150": (["results/2026-12-14/ronet_mamba_cosine150_seed*.json"], None),
     "ronet_cosine60": (["results/2026-12-14/ronet_mamba_cosine60_seed*.json"], None),
     "ronet_bilstm_cosine30": (["results/2026-12-14/ronet_bilstm_cosine30_seed*.json"], None),
@@ -212,6 +213,30 @@ def mcd_online() -> str:
     return table(head, rows)
 
 
+#: every MCD sequence of our copy, training then test, as cv's folds hold them out
+MCD_ALL = ("ntu_day_04", "ntu_day_05", "ntu_day_06", "ntu_day_09", "ntu_night_03", "ntu_night_09", "ntu_night_12",
+           *MCD)
+
+
+def mcd_cv() -> str:
+    """recipe=go cross-validated (leave one sequence out) per held-out sequence, beside the same
+    recipe on the test split."""
+    cv, go = group("cv_go"), group("run_go")
+    head = ["held-out sequence", "GO, cv (paper metric)", "GO, cv (frame G)", "off the map", "GO, test split",
+            "paper GO"]
+    rows = []
+    for seq in MCD_ALL:
+        m = cv.per_seed[cv.seeds[0]] if cv.seeds else next(iter(cv.per_seed.values()))
+        off = m.get(f"test/frac_uncovered/{seq}", 0.0)
+        rows.append([seq, f"{m[f'test/rmse/{seq}']:.2f}", f"{m[f'test/rmse_G/{seq}']:.2f}", f"{100 * off:.0f} %",
+                     go.cell(f"test/rmse/{seq}") if seq in MCD else "–",
+                     f"{PAPER_MCD['GO'][seq]:.2f}" if seq in MCD else "–"])
+    m = cv.per_seed[cv.seeds[0]] if cv.seeds else next(iter(cv.per_seed.values()))
+    rows.append(["**mean over the 11 folds** (worst)", f"**{m['test/rmse']:.2f}** ({m['test/rmse_max']:.2f})",
+                 f"{m['test/rmse_G']:.2f}", "–", "–", "–"])
+    return table(head, rows)
+
+
 def ronet_headline() -> str:
     ours, bilstm = group("ronet_cosine150"), group("ronet_bilstm_150")
     return (f"RoNet (centimetres, both test files; trained on three of RoNet's validation files, as its "
@@ -295,7 +320,8 @@ def ronet() -> str:
 #: file -> {block name: its generator}
 BLOCKS = {
     "README.md": {"mcd-headline": mcd_headline, "mcd-best-print": mcd_best_print,
-                  "mcd-best-range": mcd_best_range, "ronet-headline": ronet_headline, "mcd-online": mcd_online},
+                  "mcd-best-range": mcd_best_range, "ronet-headline": ronet_headline, "mcd-online": mcd_online,
+                  "mcd-cv": mcd_cv},
     "docs/results.md": {"mcd-main": mcd_main, "mcd-best-seeds": mcd_best_seeds, "mcd-run": mcd_run_seeds,
                         "mcd-steps": mcd_steps, "mcd-online": mcd_online,
                         "ronet": ronet},
