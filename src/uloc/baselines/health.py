@@ -48,50 +48,65 @@ class AnchorMonitor:
         self.rows = 0
         self.last_t: float | None = None
         self.suspects: set[int] = set()  # anchors flagged biased: left out of the others' positions
+        self._bias = np.full(A, np.nan)  # the bias estimates, recomputed when residuals come in
+        self._biased: dict[int, str] = {}
 
     def _expected(self, est: np.ndarray) -> np.ndarray:
         """(A,) whether a training drive heard each anchor from a tag's current cell."""
         out = np.zeros(len(self.anchors), bool)
         if self.place is None:
             return out
-        table = self.place.__dict__.get("_table")
-        if table is None:
-            table = self.place.__dict__["_table"] = {key: float(v) for key, v in self.place.spread.items()}
+        cells = self.__dict__.get("_cells")
+        if cells is None:  # (ix, iy) -> the anchors the place model has there, built once
+            cells = self.__dict__["_cells"] = {}
+            for ix, iy, a in self.place.spread.index:
+                cells.setdefault((int(ix), int(iy)), np.zeros(len(self.anchors), bool))[int(a)] = True
         for p in est:
             if np.isfinite(p[:2]).all():
-                ix, iy = (int(np.floor(v / self.place.cell)) for v in p[:2])
-                for a in range(len(self.anchors)):
-                    if not out[a] and (ix, iy, a) in table:
-                        out[a] = True
+                found = cells.get((int(np.floor(p[0] / self.place.cell)), int(np.floor(p[1] / self.place.cell))))
+                if found is not None:
+                    out |= found
         return out
 
     def _leave_one_out(self, p: np.ndarray, ranges: np.ndarray) -> dict[int, float]:
-        """Per heard anchor of one tag, its residual against the others' position (see the module doc)."""
+        """Per heard anchor of one tag, its residual against the others' position (see the module
+        doc): each anchor's Gauss-Newton step solved from the 2 x 2 normal equations less its own
+        row, all anchors at once."""
         heard = np.flatnonzero(ranges > 0)
-        out = {}
         if len(heard) < 4 or not np.isfinite(p).all():
-            return out
+            return {}
         diff = p - self.anchors[heard]
         dist = np.maximum(np.linalg.norm(diff, axis=1), 1e-6)
         jac = diff[:, :2] / dist[:, None]  # d distance / d (x, y)
         res = ranges[heard] - dist
+        outer = jac[:, :, None] * jac[:, None, :]  # (n, 2, 2)
+        rhs = jac * res[:, None]
+
+        def residuals(drop: np.ndarray) -> np.ndarray:
+            """Each anchor's residual from the others less ``drop`` (all others where < 3 remain)."""
+            keep = ~drop
+            n_other = keep.sum() - keep  # the others kept, per anchor
+            use = np.where((n_other >= 3)[:, None], keep[None, :], True) & ~np.eye(len(heard), dtype=bool)
+            normal = np.einsum("ij,jkl->ikl", use.astype(float), outer)
+            grad = use.astype(float) @ rhs
+            det = normal[:, 0, 0] * normal[:, 1, 1] - normal[:, 0, 1] * normal[:, 1, 0]
+            det = np.where(np.abs(det) > 1e-9, det, np.nan)  # collinear others: no residual
+            step = np.stack([normal[:, 1, 1] * grad[:, 0] - normal[:, 0, 1] * grad[:, 1],
+                             normal[:, 0, 0] * grad[:, 1] - normal[:, 1, 0] * grad[:, 0]], 1) / det[:, None]
+            q = np.repeat(p[None], len(heard), 0)
+            q[:, :2] += step
+            return ranges[heard] - np.linalg.norm(q - self.anchors[heard], axis=1)
+
         trusted = np.array([a not in self.suspects for a in heard])
-
-        def residual(i: int, drop: np.ndarray) -> float:
-            keep = (np.arange(len(heard)) != i) & ~drop
-            if keep.sum() < 3:
-                keep = np.arange(len(heard)) != i
-            step, *_ = np.linalg.lstsq(jac[keep], res[keep], rcond=None)
-            q = p.copy()
-            q[:2] += step
-            return float(ranges[heard[i]] - np.linalg.norm(q - self.anchors[heard[i]]))
-
-        first = np.array([residual(i, ~trusted) for i in range(len(heard))])
-        worst = int(np.argmax(np.abs(first)))  # this row's most suspect anchor: out of the others' positions
-        drop = ~trusted | (np.arange(len(heard)) == worst)
-        for i, a in enumerate(heard):
-            out[int(a)] = first[i] if i == worst or len(heard) < 5 else residual(i, drop)
-        return out
+        first = residuals(~trusted)
+        out = first
+        if len(heard) >= 5 and np.isfinite(first).any():
+            worst = int(np.nanargmax(np.abs(first)))  # this row's most suspect anchor: out of the others' positions
+            drop = ~trusted
+            drop[worst] = True
+            out = residuals(drop)
+            out[worst] = first[worst]
+        return {int(a): float(r) for a, r in zip(heard, out, strict=True) if np.isfinite(r)}
 
     def update(self, t: float, ranges: np.ndarray, est: np.ndarray) -> None:
         """One row: ``ranges`` (tags, A), 0 = not heard; ``est`` (tags, 3) in the anchors' frame."""
@@ -102,33 +117,32 @@ class AnchorMonitor:
         self.unheard_s[heard] = 0.0
         self.unheard_s[expected] += dt
         self.rows += 1
-        if self.rows % self.every == 0:
-            for k in range(len(ranges)):
-                for a, r in self._leave_one_out(np.asarray(est[k], float), ranges[k]).items():
-                    self.residuals[a].append((float(t), r))
+        if self.rows % self.every:
+            return
+        for k in range(len(ranges)):  # every ``every`` rows: the residuals, the window, the estimates
+            for a, r in self._leave_one_out(np.asarray(est[k], float), ranges[k]).items():
+                self.residuals[a].append((float(t), r))
         for q in self.residuals:
             while q and q[0][0] < float(t) - self.window_s:
                 q.popleft()
+        self._bias = np.array([np.median([r for _, r in q]) if len(q) >= self.min_samples else np.nan
+                               for q in self.residuals])
+        self._biased, count = {}, 0
+        for a in np.argsort(-np.nan_to_num(np.abs(self._bias), nan=-1.0)):
+            b = self._bias[a]
+            if np.isfinite(b) and abs(b) > self.bias_flag * (2 if count else 1):
+                self._biased[int(a)] = f"bias{b:+.2f}"
+                count += 1
+        self.suspects = set(self._biased)
 
     def bias(self) -> np.ndarray:
         """(A,) each anchor's bias estimate (m; NaN with fewer than ``min_samples`` residuals)."""
-        return np.array([np.median([r for _, r in q]) if len(q) >= self.min_samples else np.nan
-                         for q in self.residuals])
+        return self._bias.copy()
 
     def flags(self) -> dict[int, str]:
         """Anchor -> ``dead`` or ``bias+0.98`` for every anchor that looks so now."""
         out = {int(a): "dead" for a in np.flatnonzero(self.unheard_s >= self.dead_s)}
-        bias = self.bias()
-        biased = 0
-        for a in np.argsort(-np.nan_to_num(np.abs(bias), nan=-1.0)):
-            b = bias[a]
-            if not np.isfinite(b) or abs(b) <= self.bias_flag * (2 if biased else 1):
-                continue
-            if int(a) not in out:
-                out[int(a)] = f"bias{b:+.2f}"
-                biased += 1
-        self.suspects = {a for a, v in out.items() if v.startswith("bias")}
-        return out
+        return {**{a: v for a, v in self._biased.items() if a not in out}, **out}
 
     @staticmethod
     def describe(flags: dict[int, str]) -> str:

@@ -101,7 +101,11 @@ def _test_files(recipe, stages: dict, out: Path):
     if not hasattr(dm, "label_dir"):
         raise ULocError(f"robustness: data {dm.name} is not in the MCD layout (packed CSVs with ranges per anchor)")
     dm.prepare_data()  # simulated data: generated here
-    return dm, list(dm.names["test"])
+    folder = dm.label_dir()
+    names = [n for n in dm.names["test"] if (folder / f"{n}_packed.csv").is_file()]  # less absent optional ones
+    if not names:
+        raise ULocError(f"robustness: none of the test sequences {dm.names['test']} is in {folder}")
+    return dm, names
 
 
 def _faulty_copy(dm, names: list[str], scenario: dict, dest: Path, seed: int) -> Path:
