@@ -108,3 +108,17 @@ def test_every_fault_class_leaves_a_finite_estimate(drive, clean, fault):
     assert np.isfinite(est).all()
     if fault["kind"] == "dropout":
         assert rmse_mid(est, drive[2]) <= 2 * rmse_mid(clean[0], drive[2]) + 0.5
+
+
+def test_bias_correction_brings_a_biased_anchor_back(drive, clean):
+    """go.online_bias_correction: a 1 m bias on the busiest anchor costs at most 1.3x the clean
+    RMSE with the flagged anchor's ranges corrected, and less than without the correction."""
+    from dataclasses import replace
+
+    anchors, t, pos, _, place, ground = drive
+    biased = faulty(drive, {"kind": "bias", "anchor": busiest(drive[3]), "meters": 1.0})
+    est = {}
+    for on in (False, True):
+        online = OnlineGO(anchors, replace(CFG, online_bias_correction=on), 2, ground=ground, place=None)
+        est[on] = np.stack([online.update(t[i], biased[i]) for i in range(len(t))])
+    assert rmse_mid(est[True], pos) <= 1.3 * rmse_mid(clean[0], pos) < rmse_mid(est[False], pos)

@@ -54,6 +54,9 @@ class GOConfig:
     online_keep: int = _DEFAULTS["online_keep"]
     # online: the learner's estimate at every row, or only at the rows where its prior acts
     online_learner: str = _DEFAULTS["online_learner"]
+    # online: the ranges of an anchor that the anchor monitor (uloc.baselines.health) flags as
+    # biased are corrected by its bias estimate before they enter the graph
+    online_bias_correction: bool = _DEFAULTS["online_bias_correction"]
     # GTSAM's stopping rule per round: the relative cost decrease below which it stops
     gtsam_tol: float = _DEFAULTS["gtsam_tol"]
     sigma_range: float = _DEFAULTS["sigma_range"]  # m
@@ -199,6 +202,8 @@ class GOConfig:
         count("online_keep", 3, "a number of rows >= 3")
         if self.online_learner not in ("every", "prior"):
             bad("online_learner", "choose every or prior")
+        if not isinstance(self.online_bias_correction, bool):
+            bad("online_bias_correction", "true or false")
         real("gtsam_tol", what="a fraction > 0")
         if self.loss not in LOSSES:
             bad("loss", f"choose {', '.join(LOSSES)}")

@@ -19,6 +19,10 @@ factors are those of the batch graph (:mod:`uloc.baselines.gtsam_backend`), buil
   the learner's jumps from its running median over the last ``go.learned_jump_window`` rows
   (causal: past rows only).
 
+Every row also feeds the anchor monitor (:class:`~uloc.baselines.health.AnchorMonitor`, kept
+across restarts): which anchors look dead or biased; with ``go.online_bias_correction`` the
+ranges of an anchor flagged biased enter the graph less its bias estimate.
+
 Anchors are keys held by ``NonlinearEqualityPoint3`` whose timestamps are renewed each row, so
 the smoother never marginalizes them. Restarts: a row whose update fails (GTSAM's fixed-lag
 smoother has known marginalization failures) and a track that lost every anchor for longer than
@@ -36,6 +40,7 @@ import numpy as np
 from uloc.baselines.factors import range_residuals
 from uloc.baselines.geometry import multilaterate
 from uloc.baselines.gtsam_backend import anchor_key, apart, constant_velocity, height, key, robust
+from uloc.baselines.health import AnchorMonitor
 
 log = logging.getLogger("uloc")
 
@@ -75,6 +80,8 @@ class OnlineGO:
         self.rows = 0  # rows seen
         self._learned = deque(maxlen=2 * cfg.learned_jump_window + 1)
         self._history: deque = deque(maxlen=max(int(cfg.online_keep), 3))  # (row, t, positions)
+        # which anchors look dead or biased, over the whole drive (a new track keeps it)
+        self.monitor = AnchorMonitor(self.anchors, place)
         self._start()
 
     # -- the smoother ---------------------------------------------------------------------
@@ -153,6 +160,11 @@ class OnlineGO:
         cfg, n = self.cfg, self.n
         ranges = np.asarray(ranges, float)
         heard = ranges > 0
+        observed = np.where(heard, (ranges - self.offset) / self.scale, 0.0)  # as distances, for the monitor
+        if cfg.online_bias_correction and self.monitor.suspects:
+            bias, ranges = self.monitor.bias(), ranges.copy()
+            for a in self.monitor.suspects:  # the ranges of an anchor flagged biased, less its bias
+                ranges[:, a] = np.where(heard[:, a], np.maximum(ranges[:, a] - bias[a] * self.scale[a], 1e-3), 0.0)
         most = int(heard.sum(axis=-1).max())
         few = cfg.learned_max_anchors is None or most <= cfg.learned_max_anchors
         predicted = self._predict(t)
@@ -254,6 +266,7 @@ class OnlineGO:
             self._track.append(row)
         self._held = self._held + 1 if most >= 3 else 0
         self._history.append((row, t, est))
+        self.monitor.update(t, observed, est)
         if raw is not None:  # the learner's offset from the track, for the jump check
             self._learned.append(raw - est)
         return est
@@ -289,4 +302,7 @@ def solve_online(problem, cfg, progress=None, place=None) -> tuple[np.ndarray, t
             progress((i + 1) // every, (T + every - 1) // every)
     if online.restarts:
         log.info("online GO: %d restart(s) over %d rows", online.restarts, T)
+    flags = online.monitor.flags()
+    if flags:
+        log.info("online GO: anchors flagged at the end: %s", online.monitor.describe(flags))
     return out, (online.place_found, online.place_total)

@@ -73,7 +73,7 @@ class Localizer:
         self.window: deque = deque(maxlen=self.layout.seq_len)
         self.online = OnlineGO(self.site.anchors, self.go_cfg, len(self.layout.tag_index), ground=self.ground,
                                dt_typical=self.dt_typical, place=self.place)
-        self.monitor = AnchorMonitor(self.site.anchors, self.place)
+
 
     # -- frames -------------------------------------------------------------------------
     def _to_g(self, p):
@@ -112,9 +112,8 @@ class Localizer:
         heard = int((ranges > 0).sum(axis=-1).max())
         few = self.go_cfg.learned_max_anchors is None or heard <= self.go_cfg.learned_max_anchors
         source = "ranges" if heard >= 3 else "learner" if (any(asked) and few) else "motion"
-        self.monitor.update(float(t), ranges, est)
         health = {"anchors_heard": heard, "source": source, "restarted": int(self.online.restarts > restarts),
-                  "flagged": AnchorMonitor.describe(self.monitor.flags())}
+                  "flagged": AnchorMonitor.describe(self.online.monitor.flags())}
         return self._to_label(est), health
 
 

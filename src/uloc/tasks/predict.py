@@ -191,7 +191,7 @@ def _predict_localizer(cfg: DictConfig) -> tuple[dict[str, float], dict]:
             first.setdefault(int(a), (float(t - seq.t[0]), what))
     metrics["predict/flagged_anchors"] = float(len(first))
     if first:
-        bias = loc.monitor.bias()
+        bias = loc.online.monitor.bias()
         print("[uloc] anchors flagged (first at; bias estimate at the end): " + ", ".join(
             f"{a} {what.rstrip('+-.0123456789')} at {t:.0f} s" + (f" ({bias[a]:+.2f} m)" if np.isfinite(bias[a]) else "")
             for a, (t, what) in sorted(first.items())), flush=True)
