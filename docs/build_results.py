@@ -56,6 +56,8 @@ GROUPS = {
     "run_go": (["results/2026-12-20/recipe_go_seed*.json"], None),
     "run_online": (["results/2026-12-20/mcd_best_online_seed*.json"], None),
     "cv_go": (["results/2026-12-21/cv_go_seed*.json"], None),
+    "calibrated": (["results/2026-12-21/mcd_best_calibrated_seed*.json"], None),
+    "robust_online": (["results/2026-12-21/robustness_mcd_best_online_seed*.json"], None),
     "ronet_cosine150": (["results/2026-12-14/ronet_mamba_cosine150_seed*.json"], None),
     "ronet_cosine60": (["results/2026-12-14/ronet_mamba_cosine60_seed*.json"], None),
     "ronet_bilstm_cosine30": (["results/2026-12-14/ronet_bilstm_cosine30_seed*.json"], None),
@@ -237,6 +239,42 @@ def mcd_cv() -> str:
     return table(head, rows)
 
 
+def mcd_calibrated() -> str:
+    """recipe=mcd_best_calibrated per seed beside recipe=mcd_best's same seeds (and the ratio)."""
+    cal, run = group("calibrated"), group("run_best")
+    head = ["sequence"] + [f"{t}, seed {s}" for s in cal.seeds for t in ("anchor-free", "surveyed", "ratio")] + [
+        "paper ULOC"]
+    rows = []
+    for seq in MCD:
+        key = f"test/rmse/{seq}"
+        cells = []
+        for s in cal.seeds:
+            a, b = cal.per_seed[s][key], run.per_seed[s][key]
+            cells += [f"{a:.2f}", f"{b:.2f}", f"{a / b:.2f}×"]
+        rows.append([seq] + cells + [f"{PAPER_MCD['ULOC'][seq]:.2f}"])
+    return table(head, rows)
+
+
+#: the robustness grid's scenarios in the order of the table
+def _scenarios(metrics: dict) -> list[str]:
+    return list(dict.fromkeys(k.split("/")[2] for k in metrics if k.startswith("test/rmse/") and k.count("/") >= 3))
+
+
+def mcd_robustness() -> str:
+    """robustness of recipe=mcd_best_online (seed 0's learner): per scenario the recipe's RMSE per
+    test sequence, its worst ratio to the clean run, and the learner alone's mean over them."""
+    rob = group("robust_online")
+    m = rob.per_seed[rob.seeds[0]] if rob.seeds else next(iter(rob.per_seed.values()))
+    head = ["scenario"] + list(MCD) + ["worst × clean", "learner alone, mean"]
+    rows = []
+    for scen in _scenarios(m):
+        own = [m[f"test/rmse/{scen}/{q}"] for q in MCD]
+        ratio = max(v / m[f"test/rmse/clean/{q}"] for v, q in zip(own, MCD, strict=True))
+        learner = sum(m[f"test/rmse/{scen}/{q}/learner"] for q in MCD) / len(MCD)
+        rows.append([scen] + [f"{v:.2f}" for v in own] + [f"{ratio:.2f}", f"{learner:.2f}"])
+    return table(head, rows)
+
+
 def ronet_headline() -> str:
     ours, bilstm = group("ronet_cosine150"), group("ronet_bilstm_150")
     return (f"RoNet (centimetres, both test files; trained on three of RoNet's validation files, as its "
@@ -323,7 +361,8 @@ BLOCKS = {
                   "mcd-best-range": mcd_best_range, "ronet-headline": ronet_headline, "mcd-online": mcd_online,
                   "mcd-cv": mcd_cv},
     "docs/results.md": {"mcd-main": mcd_main, "mcd-best-seeds": mcd_best_seeds, "mcd-run": mcd_run_seeds,
-                        "mcd-steps": mcd_steps, "mcd-online": mcd_online,
+                        "mcd-steps": mcd_steps, "mcd-online": mcd_online, "mcd-calibrated": mcd_calibrated,
+                        "mcd-robustness": mcd_robustness,
                         "ronet": ronet},
 }
 

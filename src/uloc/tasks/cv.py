@@ -33,7 +33,6 @@ import os
 import shlex
 import subprocess
 import sys
-import time
 import uuid
 from pathlib import Path
 
@@ -43,9 +42,8 @@ from omegaconf import DictConfig, OmegaConf
 
 from uloc.errors import ULocError, read_json
 from uloc.evaluation.cv import make_folds, recipe_hash
-from uloc.mlflow_store import prepare_mlflow_store
 from uloc.tasks import builders, reporting, resources
-from uloc.tasks.run import _compose, _logger_choice, check_recipe
+from uloc.tasks.run import ParentRun, _compose, _logger_choice, check_recipe
 
 log = logging.getLogger("uloc")
 LAUNCHERS = ("basic", "joblib", "slurm")
@@ -99,40 +97,6 @@ def _freeze(recipe, out: Path) -> str:
         path.write_text("# @package recipe\n# frozen by cv: the resolved recipe every fold runs\n"
                         + OmegaConf.to_yaml(OmegaConf.create(plain)))
     return digest
-
-
-class CVRun:
-    """The cv's MLflow run (no-op without an MLflow logger): every fold's run is its child."""
-
-    def __init__(self, cfg, experiment: str, tags: dict[str, str]):
-        self.client = self.run_id = None
-        lcfg = (cfg.get("logger") or {}).get("mlflow")
-        if lcfg is None:
-            return
-        import mlflow
-
-        self.uri = str(lcfg.tracking_uri)
-        try:
-            prepare_mlflow_store(lcfg, experiment)
-            self.client = mlflow.MlflowClient(self.uri)
-            exp = self.client.get_experiment_by_name(experiment)
-            self.run_id = self.client.create_run(exp.experiment_id, run_name=f"cv-{tags['recipe']}",
-                                                 tags=tags).info.run_id
-        except Exception as exc:
-            raise ULocError(f"MLflow store {self.uri}: {type(exc).__name__}: {str(exc).splitlines()[0]}") from None
-
-    def finish(self, metrics: dict, files: list[Path], status: str = "FINISHED") -> None:
-        if self.client is None:
-            return
-        from mlflow.entities import Metric
-
-        now = int(time.time() * 1000)
-        numbers = [Metric(k, float(v), now, 0) for k, v in metrics.items() if np.isfinite(v)]
-        for i in range(0, len(numbers), 500):
-            self.client.log_batch(self.run_id, metrics=numbers[i:i + 500])
-        for path in files:
-            self.client.log_artifact(self.run_id, str(path))
-        self.client.set_terminated(self.run_id, status)
 
 
 def _launch(cfg, out: Path, name: str, digest: str, scheme, sequences: list[str], seeds: list[int],
@@ -261,13 +225,14 @@ def cv(cfg: DictConfig):
           + "; ".join(",".join(f["test"]) for f in folds), flush=True)
     cv_id = uuid.uuid4().hex[:12]
     experiment = str(cfg.experiment_name)
-    parent = CVRun(cfg, experiment, {"task": "cv", "recipe": name, "model": f"cv:{name}", "recipe_hash": digest,
-                                     "cv": cv_id, "folds": str(scheme), "seeds": ",".join(map(str, seeds))})
+    parent = ParentRun(cfg, experiment, {"task": "cv", "recipe": name, "model": f"cv:{name}", "recipe_hash": digest,
+                                         "cv": cv_id, "folds": str(scheme), "seeds": ",".join(map(str, seeds))},
+                       run_name=f"cv-{name}")
     try:
         _launch(cfg, out, name, digest, scheme, sequences, seeds, len(folds), cv_id, parent.run_id, launcher)
         table = _gather(out, digest, folds, seeds)
     except BaseException:
-        parent.finish({}, [], "FAILED")
+        parent.end("FAILED")
         raise
     table.to_csv(out / "cv.csv", index=False)
     (out / "cv.md").write_text(_markdown(table, name, scheme, digest))
@@ -278,7 +243,8 @@ def cv(cfg: DictConfig):
         metrics.update({f"{k}/seed{seed}" if not k.startswith("cv/") else k: v for k, v in own.items()})
     per_seed = table.groupby("seed")["rmse" if "rmse" in table else "rmse_cm"].mean()
     metrics["cv/mean"] = float(per_seed.mean())
-    parent.finish(metrics, [out / "cv.md", out / "cv.csv"])
+    parent.log({k: v for k, v in metrics.items() if np.isfinite(v)}, {}, {}, [out / "cv.md", out / "cv.csv"])
+    parent.end("FINISHED")
     print("\n" + (out / "cv.md").read_text(), flush=True)
     print(f"[uloc] cv {name}: {out / 'cv.md'}; per seed seed<s>/ (record run={out}/seed<s> out=...)"
           + (f"; MLflow run {parent.run_id}" if parent.run_id else ""), flush=True)

@@ -38,8 +38,7 @@ from uloc.data.faults import Fault, apply
 from uloc.data.readers import read_mcd_csv, write_mcd_csv
 from uloc.errors import ULocError
 from uloc.tasks import builders, reporting, resources
-from uloc.tasks.cv import CVRun
-from uloc.tasks.run import _best_checkpoint, _compose, check_recipe, run
+from uloc.tasks.run import ParentRun, _best_checkpoint, _compose, check_recipe, run
 
 log = logging.getLogger("uloc")
 #: the label folders of an MCD-layout data folder whose test files get the faults
@@ -217,8 +216,9 @@ def robustness(cfg: DictConfig):
     learner = next((s for s, spec in stages.items() if spec["task"] in ("fit", "test")), None)
     print(f"[uloc] robustness {name}: {len(grid)} scenarios on {', '.join(names)}", flush=True)
     rid = uuid.uuid4().hex[:12]
-    parent = CVRun(cfg, str(cfg.experiment_name), {"task": "robustness", "recipe": name, "model": f"robustness:{name}",
-                                                  "robustness": rid})
+    parent = ParentRun(cfg, str(cfg.experiment_name), {"task": "robustness", "recipe": name,
+                                                       "model": f"robustness:{name}", "robustness": rid},
+                       run_name=f"robustness-{name}")
     rows, failed = [], {}
     t0 = time.perf_counter()
     try:
@@ -254,7 +254,7 @@ def robustness(cfg: DictConfig):
                                  "anchor": scen["anchor"], "estimator": est, "sequence": key.split("/")[-1],
                                  "rmse": value})
     except BaseException:
-        parent.finish({}, [], "FAILED")
+        parent.end("FAILED")
         raise
     frame = _table(rows)
     frame.to_csv(out / "robustness.csv", index=False)
@@ -275,7 +275,8 @@ def robustness(cfg: DictConfig):
     info["scenarios"] = [{k: v for k, v in s.items() if k != "parsed"} for s in grid]
     info_path.write_text(json.dumps(info, indent=1) + "\n")
     files = [out / "robustness.csv", out / "robustness.md"] + ([out / "robustness.png"] if (out / "robustness.png").is_file() else [])
-    parent.finish(metrics, files)
+    parent.log({k: v for k, v in metrics.items() if np.isfinite(v)}, {}, {}, files)
+    parent.end("FINISHED")
     print("\n" + (out / "robustness.md").read_text(), flush=True)
     print(f"[uloc] robustness {name}: {len(grid)} scenarios in {(time.perf_counter() - t0) / 60:.1f} min; "
           f"{out / 'robustness.md'}, robustness.csv, robustness.png", flush=True)

@@ -160,9 +160,10 @@ def _logger_choice(cfg: DictConfig) -> str:
 
 class ParentRun:
     """The recipe's MLflow parent run (no-op without an MLflow logger): created before the first
-    stage, so each stage's run becomes its child; the final stage's metrics and files logged on it."""
+    stage, so each stage's run becomes its child; the final stage's metrics and files logged on it.
+    ``cv`` and ``robustness`` hold one the same way over their parts' runs."""
 
-    def __init__(self, cfg: DictConfig, experiment: str, tags: dict[str, str]):
+    def __init__(self, cfg: DictConfig, experiment: str, tags: dict[str, str], run_name: str | None = None):
         self.client = self.run_id = None
         lcfg = (cfg.get("logger") or {}).get("mlflow")
         if lcfg is None or not tracking.is_global_zero():
@@ -174,7 +175,8 @@ class ParentRun:
             prepare_mlflow_store(lcfg, experiment)
             self.client = mlflow.MlflowClient(self.uri)
             exp = self.client.get_experiment_by_name(experiment)
-            run = self.client.create_run(exp.experiment_id, run_name=f"run-{tags['recipe']}-s{tags['seed']}", tags=tags)
+            run = self.client.create_run(exp.experiment_id, tags=tags,
+                                         run_name=run_name or f"run-{tags['recipe']}-s{tags['seed']}")
         except Exception as exc:
             raise ULocError(f"MLflow store {self.uri}: {type(exc).__name__}: {str(exc).splitlines()[0]}") from None
         self.run_id = run.info.run_id
@@ -258,10 +260,11 @@ def _claim(run_dir: Path, name: str, digest: str) -> None:
     path = run_dir / "recipe.json"
     if path.is_file():
         held = read_json(path, "recipe.json", "unreadable")
-        if not isinstance(held, dict) or held.get("hash") != digest:
-            raise ULocError(f"{path}: this run folder holds stages of recipe {held.get('name') if isinstance(held, dict) else '?'} "
-                            f"(hash {held.get('hash') if isinstance(held, dict) else '?'}), not of {name} as now resolved "
-                            f"(hash {digest}): choose another hydra.run.dir")
+        held = held if isinstance(held, dict) else {}
+        if held.get("hash") != digest:
+            raise ULocError(f"{path}: this run folder holds stages of recipe {held.get('name', '?')} (hash "
+                            f"{held.get('hash', '?')}), not of {name} as now resolved (hash {digest}): "
+                            "choose another hydra.run.dir")
         return
     path.write_text(json.dumps({"name": name, "hash": digest}) + "\n")
 
