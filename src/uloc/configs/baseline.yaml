@@ -32,7 +32,8 @@ go:
                       # running median; a localizer then runs its learner only there (online)
   online_bias_correction: false  # true: an anchor the monitor flags as biased (its leave-one-out residual's
                       # 30 s median beyond 0.5 m, uloc.baselines.health) has its ranges corrected by that
-                      # estimate (online)
+                      # estimate (online); off: chosen on the spatial hold-out, where a healthy anchor was
+                      # flagged and "corrected" on the clean drive (docs/experiments.md, 2026-12-21)
   gtsam_tol: 1.0e-5   # GTSAM's solver stops a round when the cost falls by less than this fraction; 1e-5 chosen
                       # on the spatial hold-out over 1e-8 (the same RMSE, fewer iterations; docs/experiments.md) (gtsam)
   sigma_range: 0.3    # m
