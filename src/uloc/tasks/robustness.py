@@ -238,11 +238,12 @@ def robustness(cfg: DictConfig):
                         run_cfg.recipe.stages[stage].ckpt_path = str(_best_checkpoint(source, stage))
             try:
                 run(run_cfg)
-            except ULocError as exc:
+            except Exception as exc:  # a faulty scenario's failure is a finding: reported, the others go on
                 if scen["name"] == "clean":
                     raise
-                failed[scen["name"]] = str(exc)
-                print(f"[uloc] robustness: scenario {scen['name']} failed: {exc}", flush=True)
+                why = str(exc) if isinstance(exc, ULocError) else f"{type(exc).__name__}: {' '.join(str(exc).split())[:300]}"
+                failed[scen["name"]] = why
+                print(f"[uloc] robustness: scenario {scen['name']} failed: {why}", flush=True)
                 continue
             scored = {name: _scores(folder, None)}
             if learner is not None:
