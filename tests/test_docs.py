@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import difflib
 import importlib.util
+import json
 import re
 from pathlib import Path
 
@@ -72,3 +73,31 @@ def test_relative_links_resolve_and_every_docs_page_is_linked():
                 assert anchor in {_anchor(h) for h in headings}, f"{page.relative_to(ROOT)}: no heading #{anchor} in {path}"
     pages = {p.resolve() for p in (ROOT / "docs").rglob("*.md")}
     assert not pages - linked, f"docs pages linked from nowhere: {sorted(str(p) for p in pages - linked)}"
+
+
+#: the result-file groups of build_results.py whose numbers come from one recipe run as committed
+RECIPE_GROUPS = ("run_best", "run_online", "run_go", "cv_go", "calibrated")
+
+
+def test_recipe_results_come_from_the_committed_recipes(build_results):
+    """Every result file behind a recipe's numbers in README.md / docs/results.md records the
+    resolved recipe it ran, and its hash equals the committed recipe's (a recipe changed after
+    its numbers were recorded fails here: rerun it, or name the files as another configuration's).
+    The five-seed files of the headline table predate recipes; the README says so."""
+    from hydra import compose, initialize_config_module
+    from omegaconf import OmegaConf
+
+    from uloc.evaluation.cv import recipe_hash
+
+    with initialize_config_module(config_module="uloc.configs", version_base="1.3"):
+        for group in RECIPE_GROUPS:
+            patterns, _ = build_results.GROUPS[group]
+            files = [p for pattern in patterns for p in sorted(ROOT.glob(pattern))]
+            assert files, group
+            for path in files:
+                recorded = json.loads(path.read_text()).get("recipe") or {}
+                assert "config" in recorded, f"{path}: no resolved recipe recorded"
+                committed = compose("run", overrides=[f"recipe={recorded['name']}", "paths.output_dir=/tmp/x"]).recipe
+                digest = recipe_hash(OmegaConf.to_container(committed, resolve=True))
+                assert recipe_hash(recorded["config"]) == digest, f"{path}: ran another {recorded['name']} than the committed one"
+                assert recorded.get("hash") in (None, digest), path
