@@ -46,3 +46,24 @@ def test_swapped_anchor_columns_are_found(tmp_path, capsys):
     assert f"column {a} -> anchor {b}" in printed and f"column {b} -> anchor {a}" in printed
     flagged = out["residual_table"]
     assert set(flagged[flagged.flag].anchor) >= {a, b}
+
+
+def test_a_biased_and_a_dead_anchor_are_flagged_per_sequence(tmp_path, capsys):
+    """A 1 m bias on one anchor and another anchor dead in the test sequence (perturb's faults):
+    check-data flags both there, the bias estimated within 0.2 m, and nothing else."""
+    from uloc.data.faults import Fault, apply
+    from uloc.data.readers import read_mcd_csv, write_mcd_csv
+
+    root = write_sim_dataset(tmp_path / "root", {"tr0": 800, "tr1": 800, "te0": 400}, seed=6)
+    for path in (root / "sim").glob("*/te0_packed.csv"):
+        seq = read_mcd_csv(path)
+        faulty, _ = apply(seq, [Fault.parse({"kind": "bias", "anchor": 3, "meters": 1.0}, 10),
+                                Fault.parse({"kind": "dead", "anchor": 6}, 10)])
+        write_mcd_csv(path, faulty)
+    metrics, out = check_data(_cfg(tmp_path, root))
+    flagged = out["anchor_health"].query("flag != ''")
+    assert sorted(zip(flagged.sequence, flagged.anchor)) == [("te0", 3), ("te0", 6)], flagged
+    row = flagged.set_index("anchor").loc[3]
+    assert row.flag.startswith("biased") and abs(row.bias - 1.0) <= 0.2
+    assert flagged.set_index("anchor").loc[6].flag == "dead"
+    assert "te0 anchor 3 biased" in capsys.readouterr().out and metrics["quality/anchor_faults"] == 2

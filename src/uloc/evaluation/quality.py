@@ -37,6 +37,44 @@ def residual_table(res: np.ndarray, flag_median: float = 1.0, flag_within: float
     return table
 
 
+def anchor_health(res: dict[str, np.ndarray], dist: dict[str, np.ndarray], bias_flag: float = 0.5,
+                  min_count: int = 200, min_expected: int = 200, dead_share: float = 0.01) -> pd.DataFrame:
+    """Per sequence and anchor, from its range residuals (``res``: name -> (T, tags, A), NaN where
+    no range) and the tags' distances to it (``dist``, the same shape): the share of rows it is
+    heard in, its median residual, and that less the anchor's median over the other sequences
+    (the bias estimate: every anchor reads a little long or short, so only its change against
+    its own other drives is a fault). Flagged ``biased`` past ``bias_flag`` m over at least
+    ``min_count`` ranges; ``dead`` where, over at least ``min_expected`` rows closer to it than
+    the median distance at which the other sequences heard it, it is heard in under
+    ``dead_share`` of them (a drive that never comes near an anchor does not flag it)."""
+    names = list(res)
+    A = next(iter(res.values())).shape[2]
+    heard = {n: np.isfinite(r).any(axis=1) for n, r in res.items()}  # (T, A) per sequence
+    rows = []
+    for n in names:
+        others = [m for m in names if m != n]
+        for a in range(A):
+            r = res[n][:, :, a]
+            r = r[np.isfinite(r)]
+            rest = np.concatenate([res[m][:, :, a][np.isfinite(res[m][:, :, a])] for m in others] or [np.zeros(0)])
+            reach = np.concatenate([dist[m][:, :, a][np.isfinite(res[m][:, :, a])] for m in others] or [np.zeros(0)])
+            near = dist[n][:, :, a].min(axis=1) < (np.median(reach) if len(reach) else -np.inf)
+            row = {"sequence": n, "anchor": a, "heard_share": float(heard[n][:, a].mean()), "count": len(r),
+                   "expected_rows": int(near.sum()),
+                   "heard_when_expected": float(heard[n][near, a].mean()) if near.any() else np.nan,
+                   "median": float(np.median(r)) if len(r) else np.nan,
+                   "others_median": float(np.median(rest)) if len(rest) else np.nan}
+            row["bias"] = row["median"] - row["others_median"]
+            if row["expected_rows"] >= min_expected and row["heard_when_expected"] < dead_share:
+                row["flag"] = "dead"
+            elif len(r) >= min_count and np.isfinite(row["bias"]) and abs(row["bias"]) > bias_flag:
+                row["flag"] = f"biased {row['bias']:+.2f} m"
+            else:
+                row["flag"] = ""
+            rows.append(row)
+    return pd.DataFrame(rows)
+
+
 def id_permutation(pos: np.ndarray, ranges: np.ndarray, anchors: np.ndarray, min_gain: float = 2.0):
     """The assignment of range columns to anchors that explains the ranges best.
 

@@ -138,6 +138,20 @@ def check_data(cfg):
     else:
         lines += [f"Anchor IDs: the listed assignment explains the ranges best (median |residual| {listed:.3f} m).", ""]
 
+    # per sequence: each anchor's bias against its own other drives, and anchors never heard
+    cuts = np.cumsum([len(s) for s in every])[:-1]
+    seq_res, seq_dist = {}, {}
+    for s, p, r in zip(every, np.split(pos_g, cuts), np.split(ranges, cuts), strict=True):
+        seq_res[s.name] = quality.residuals(p, r, anchors)
+        seq_dist[s.name] = np.linalg.norm(p[:, :, None, :] - anchors[None, None], axis=-1)
+    health = quality.anchor_health(seq_res, seq_dist) if len(every) > 1 else pd.DataFrame(columns=["flag"])
+    faults = health[health["flag"] != ""]
+    lines += ["### Anchor faults per sequence", "", "An anchor whose median residual in one sequence differs from "
+              "its median over the other sequences by more than 0.5 m (its bias estimate), or that is heard in under "
+              "1 % of the rows closer to it than the other sequences' median distance when heard (dead).", ""]
+    lines += ([_md(faults[["sequence", "anchor", "heard_share", "expected_rows", "heard_when_expected", "count",
+                           "median", "others_median", "bias", "flag"]]), ""] if len(faults) else ["None.", ""])
+
     # 2. label frames
     frames = []
     if base is not None and site is not None:
@@ -183,12 +197,16 @@ def check_data(cfg):
     print(f"  range residual against the {source.split(' (')[0]} anchors: median |r| {overall_median:.3f} m")
     print(f"  inconsistent tag/anchor pairs: {', '.join(f'tag {r.tag} anchor {r.anchor}' for r in flagged.itertuples()) or 'none'}")
     print(f"  proposed anchor ID permutation: {swap_text}")
+    print("  anchor faults: " + ("; ".join(f"{r.sequence} anchor {r.anchor} {r.flag}" for r in faults.itertuples())
+                                 or "none"))
     if cov is not None:
         print("  coverage: " + ", ".join(f"{r.sequence} {r[f'beyond_{radius:g}m']:.0%} beyond {radius:g} m"
                                          for _, r in cov.iterrows()))
     print(f"  visibility: bins with < 3 anchors {vis.bins_under_3.mean():.1%} on average; "
           f"largest gap {vis.max_gap_s.max():.2f} s")
     print(f"[uloc] report: {report}")
-    metrics = {"quality/median_abs_residual_m": overall_median, "quality/swap_proposed": float(proposed)}
+    metrics = {"quality/median_abs_residual_m": overall_median, "quality/swap_proposed": float(proposed),
+               "quality/anchor_faults": float(len(faults))}
     return metrics, {"report": report, "residual_table": table, "assignment": assign, "proposed": proposed,
+                     "anchor_health": health,
                      "coverage": cov, "visibility": vis}
