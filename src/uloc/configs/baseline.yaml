@@ -75,8 +75,8 @@ go:
                       # sigma_learned everywhere; Idea 7)
   learned_sigma_power: 1.0
   learned_jump: 20.0  # m: no prior at a step where the learner lies farther than this from its running median
-                      # over 2 learned_jump_window + 1 steps (a jump; null: off); chosen on the spatial hold-out
-                      # (Idea 8)
+                      # over 2 learned_jump_window + 1 steps (a jump; null: off); the mechanism found on a test
+                      # trace, its value chosen on the spatial hold-out (test-informed, Idea 8)
   learned_jump_window: 80
   sigma_road: null    # m: at the steps at which no tag hears more than road_max_anchors anchors (null: at every
                       # step), tie each tag's distance across the prior map's path: from the nearest training
