@@ -20,9 +20,10 @@ estimate for it, causally, and keeps per anchor:
   ``dead_s`` seconds of that.
 
 A median and thresholds rather than a filter: the residuals are heavy-tailed (multipath, NLOS
-bursts), and a flag must not flicker with them. Detection only; what a flag does to the estimate
-is the estimator's business. Swapped anchor IDs need the labels (``check-data`` proposes a
-permutation); they show here as two biased anchors.
+bursts), and a flag must not flicker with them. Detection only: online GO can subtract a
+flagged anchor's bias (``go.online_bias_correction``, off: on the spatial hold-out it corrected a
+healthy anchor). Swapped anchor IDs need the labels (``check-data`` proposes a permutation); this
+monitor has no rule for them (they would show, if at all, as biased anchors; not tested).
 """
 
 from __future__ import annotations
