@@ -62,7 +62,7 @@ def test_a_biased_and_a_dead_anchor_are_flagged_per_sequence(tmp_path, capsys):
         write_mcd_csv(path, faulty)
     metrics, out = check_data(_cfg(tmp_path, root))
     flagged = out["anchor_health"].query("flag != ''")
-    assert sorted(zip(flagged.sequence, flagged.anchor)) == [("te0", 3), ("te0", 6)], flagged
+    assert sorted(zip(flagged.sequence, flagged.anchor, strict=True)) == [("te0", 3), ("te0", 6)], flagged
     row = flagged.set_index("anchor").loc[3]
     assert row.flag.startswith("biased") and abs(row.bias - 1.0) <= 0.2
     assert flagged.set_index("anchor").loc[6].flag == "dead"

@@ -52,23 +52,6 @@ class AnchorMonitor:
         self._bias = np.full(A, np.nan)  # the bias estimates, recomputed when residuals come in
         self._biased: dict[int, str] = {}
 
-    def _expected(self, est: np.ndarray) -> np.ndarray:
-        """(A,) whether a training drive heard each anchor from a tag's current cell."""
-        out = np.zeros(len(self.anchors), bool)
-        if self.place is None:
-            return out
-        cells = self.__dict__.get("_cells")
-        if cells is None:  # (ix, iy) -> the anchors the place model has there, built once
-            cells = self.__dict__["_cells"] = {}
-            for ix, iy, a in self.place.spread.index:
-                cells.setdefault((int(ix), int(iy)), np.zeros(len(self.anchors), bool))[int(a)] = True
-        for p in est:
-            if np.isfinite(p[:2]).all():
-                found = cells.get((int(np.floor(p[0] / self.place.cell)), int(np.floor(p[1] / self.place.cell))))
-                if found is not None:
-                    out |= found
-        return out
-
     def _leave_one_out(self, p: np.ndarray, ranges: np.ndarray) -> dict[int, float]:
         """Per heard anchor of one tag, its residual against the others' position (see the module
         doc): each anchor's Gauss-Newton step solved from the 2 x 2 normal equations less its own
@@ -114,7 +97,8 @@ class AnchorMonitor:
         dt = 0.0 if self.last_t is None else max(float(t) - self.last_t, 0.0)
         self.last_t = float(t)
         heard = (ranges > 0).any(axis=0)
-        expected = self._expected(est) & ~heard
+        expected = ~heard & (self.place.heard_from(est, len(self.anchors)) if self.place is not None
+                             else np.zeros(len(self.anchors), bool))
         self.unheard_s[heard] = 0.0
         self.unheard_s[expected] += dt
         self.rows += 1

@@ -179,6 +179,20 @@ class PlaceModel:
                     out[k, a] = max(v / self.ref_spread, 1.0)
         return out
 
+    def heard_from(self, positions: np.ndarray, n_anchors: int) -> np.ndarray:
+        """(n_anchors,) whether training ranges of each anchor were heard from the cell of any of
+        ``positions`` (tags, 3): the anchors the table has a value for there."""
+        cells = self.__dict__.get("_cells")
+        if cells is None:  # (ix, iy) -> the anchors with a value, built once
+            cells = self.__dict__["_cells"] = {}
+            for ix, iy, a in self.spread.index:
+                cells.setdefault((int(ix), int(iy)), set()).add(int(a))
+        out = np.zeros(n_anchors, bool)
+        for p in positions:
+            if np.isfinite(p[:2]).all():
+                out[list(cells.get((int(np.floor(p[0] / self.cell)), int(np.floor(p[1] / self.cell))), ()))] = True
+        return out
+
     def cells(self) -> int:
         """The (cell, anchor) pairs with a value."""
         return len(self.spread)

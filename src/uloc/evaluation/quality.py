@@ -11,10 +11,15 @@ from scipy.optimize import linear_sum_assignment
 from uloc.evaluation.scoring import distance_to_training
 
 
-def residuals(pos: np.ndarray, ranges: np.ndarray, anchors: np.ndarray) -> np.ndarray:
+def distances(pos: np.ndarray, anchors: np.ndarray) -> np.ndarray:
+    """|p - anchor| for every tag position and anchor: pos (T, tags, 3) -> (T, tags, A)."""
+    return np.linalg.norm(pos[:, :, None, :] - anchors[None, None], axis=-1)
+
+
+def residuals(pos: np.ndarray, ranges: np.ndarray, anchors: np.ndarray, dist: np.ndarray | None = None) -> np.ndarray:
     """range - |p - anchor| where a range was measured, nan elsewhere. pos (T, tags, 3) in the
-    anchors' frame, ranges (T, tags, A) -> (T, tags, A)."""
-    dist = np.linalg.norm(pos[:, :, None, :] - anchors[None, None], axis=-1)
+    anchors' frame, ranges (T, tags, A) -> (T, tags, A); ``dist``: :func:`distances`, if at hand."""
+    dist = distances(pos, anchors) if dist is None else dist
     return np.where(ranges > 0, ranges - dist, np.nan)
 
 

@@ -119,7 +119,8 @@ def check_data(cfg):
 
         cal = calibrate_anchors(pos_g, ranges)
         anchors, source = cal.anchors, "self-calibrated from the labels (ID swaps cannot show against these)"
-    res = quality.residuals(pos_g, ranges, anchors)
+    dist = quality.distances(pos_g, anchors)
+    res = quality.residuals(pos_g, ranges, anchors, dist)
     table = quality.residual_table(res)
     finite = res[np.isfinite(res)]
     overall_median = float(np.median(np.abs(finite))) if len(finite) else float("nan")
@@ -140,11 +141,10 @@ def check_data(cfg):
 
     # per sequence: each anchor's bias against its own other drives, and anchors never heard
     cuts = np.cumsum([len(s) for s in every])[:-1]
-    seq_res, seq_dist = {}, {}
-    for s, p, r in zip(every, np.split(pos_g, cuts), np.split(ranges, cuts), strict=True):
-        seq_res[s.name] = quality.residuals(p, r, anchors)
-        seq_dist[s.name] = np.linalg.norm(p[:, :, None, :] - anchors[None, None], axis=-1)
-    health = quality.anchor_health(seq_res, seq_dist) if len(every) > 1 else pd.DataFrame(columns=["flag"])
+    names = [s.name for s in every]
+    health = (quality.anchor_health(dict(zip(names, np.split(res, cuts), strict=True)),
+                                    dict(zip(names, np.split(dist, cuts), strict=True)))
+              if len(every) > 1 else pd.DataFrame(columns=["flag"]))
     faults = health[health["flag"] != ""]
     lines += ["### Anchor faults per sequence", "", "An anchor whose median residual in one sequence differs from "
               "its median over the other sequences by more than 0.5 m (its bias estimate), or that is heard in under "

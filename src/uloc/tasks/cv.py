@@ -43,7 +43,7 @@ from omegaconf import DictConfig, OmegaConf
 from uloc.errors import ULocError, read_json
 from uloc.evaluation.cv import make_folds, recipe_hash
 from uloc.tasks import builders, reporting, resources
-from uloc.tasks.run import ParentRun, _compose, _logger_choice, check_recipe
+from uloc.tasks.run import ParentRun, _logger_choice, check_recipe, stage_data
 
 log = logging.getLogger("uloc")
 LAUNCHERS = ("basic", "joblib", "slurm")
@@ -70,10 +70,7 @@ def _seeds(cfg) -> list[int]:
 def recipe_sequences(recipe, stages: dict, out: Path) -> list[str]:
     """Every sequence of the recipe's data that is present (train, val and test of its first
     stage's data config), in that order."""
-    first = next(iter(stages.values()))
-    own = [o.replace("{run_dir}", str(out)) for o in first["overrides"] + first["extra"]]
-    data_cfg = _compose(first["task"], [*own, f"paths.output_dir={out}"]).data
-    dm = builders.build_datamodule(data_cfg)
+    dm = builders.build_datamodule(stage_data(next(iter(stages.values())), out, out))
     dm.prepare_data()  # simulated data: generated here
     names = []
     for role in ("train", "val", "test"):

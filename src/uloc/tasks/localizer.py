@@ -7,7 +7,7 @@ sigmas, and :class:`~uloc.baselines.online.OnlineGO` adds the row to GTSAM's fix
 (the place model's sigma from the place the row is predicted at). The row's position comes back
 at once (causal), in the labels' frame, with a health record: anchors heard, whether the estimate
 rests on the ranges or on the learner, the smoother's restarts, and the anchors that look dead or
-biased now (:class:`~uloc.baselines.health.AnchorMonitor`, e.g. ``3:bias+0.98;7:dead``).
+biased now (:class:`~uloc.baselines.health.AnchorMonitor`: ``{anchor: "dead" | "bias+0.98"}``).
 
 Built in process from a recipe (:func:`from_recipe`: the recipe's geometric stage fitted on its
 training data, the learner from a checkpoint) or loaded from a bundle (:func:`load_bundle`) that
@@ -32,7 +32,6 @@ import yaml
 from omegaconf import OmegaConf
 
 from uloc.baselines.go import GOConfig, GroundMap
-from uloc.baselines.health import AnchorMonitor
 from uloc.baselines.online import OnlineGO
 from uloc.baselines.ranging import PlaceModel, RangeModel
 from uloc.errors import ULocError
@@ -113,7 +112,7 @@ class Localizer:
         few = self.go_cfg.learned_max_anchors is None or heard <= self.go_cfg.learned_max_anchors
         source = "ranges" if heard >= 3 else "learner" if (any(asked) and few) else "motion"
         health = {"anchors_heard": heard, "source": source, "restarted": int(self.online.restarts > restarts),
-                  "flagged": AnchorMonitor.describe(self.online.monitor.flags())}
+                  "flagged": self.online.monitor.flags()}
         return self._to_label(est), health
 
 

@@ -18,6 +18,7 @@ import pandas as pd
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from uloc.baselines.health import AnchorMonitor
 from uloc.errors import ULocError
 from uloc.evaluation import scoring
 from uloc.evaluation.estimates import Layout
@@ -172,8 +173,9 @@ def _predict_localizer(cfg: DictConfig) -> tuple[dict[str, float], dict]:
     frame.update({f"pred_pt{k}{ax}": flat[:, 3 * k + j] for k in range(n) for j, ax in enumerate("xyz")})
     if n > 1:
         frame.update({f"pred_mid{ax}": pos[:, :, j].mean(1) for j, ax in enumerate("xyz")})
-    for key in ("anchors_heard", "source", "restarted", "flagged"):
+    for key in ("anchors_heard", "source", "restarted"):
         frame[key] = [h[key] for h in health]
+    frame["flagged"] = [AnchorMonitor.describe(h["flagged"]) for h in health]  # e.g. 3:bias+0.98;7:dead
     out = Path(str(cfg.out)) if cfg.get("out") else reporting.output_dir(cfg) / "predictions.csv"
     out.parent.mkdir(parents=True, exist_ok=True)
     pd.DataFrame(frame).to_csv(out, index=False, float_format="%.6f")
@@ -186,9 +188,8 @@ def _predict_localizer(cfg: DictConfig) -> tuple[dict[str, float], dict]:
           f"p99 {metrics['predict/step_ms_p99']:.2f} ms ({torch.get_num_threads()} threads)")
     first: dict[int, tuple[float, str]] = {}  # anchor -> (s from the start, what) when first flagged
     for t, h in zip(seq.t, health, strict=True):
-        for item in filter(None, h["flagged"].split(";")):
-            a, what = item.split(":")
-            first.setdefault(int(a), (float(t - seq.t[0]), what))
+        for a, what in h["flagged"].items():
+            first.setdefault(a, (float(t - seq.t[0]), what))
     metrics["predict/flagged_anchors"] = float(len(first))
     if first:
         bias = loc.online.monitor.bias()

@@ -38,7 +38,7 @@ from uloc.data.faults import Fault, apply
 from uloc.data.readers import read_mcd_csv, write_mcd_csv
 from uloc.errors import ULocError
 from uloc.tasks import builders, reporting, resources
-from uloc.tasks.run import ParentRun, _best_checkpoint, _compose, check_recipe, run
+from uloc.tasks.run import ParentRun, _best_checkpoint, _compose, check_recipe, run, stage_data
 
 log = logging.getLogger("uloc")
 #: the label folders of an MCD-layout data folder whose test files get the faults
@@ -94,9 +94,7 @@ def scenarios(grid, extra, n_anchors: int) -> list[dict]:
 def _test_files(recipe, stages: dict, out: Path):
     """(the data module of the recipe's final stage, its test sequences' names)."""
     final = stages[str(recipe.get("final") or list(stages)[-1])]
-    own = [o.replace("{run_dir}", str(out / "runs" / "clean")) for o in final["overrides"] + final["extra"]]
-    data_cfg = _compose(final["task"], [*own, f"paths.output_dir={out}"]).data
-    dm = builders.build_datamodule(data_cfg)
+    dm = builders.build_datamodule(stage_data(final, out / "runs" / "clean", out))
     if not hasattr(dm, "label_dir"):
         raise ULocError(f"robustness: data {dm.name} is not in the MCD layout (packed CSVs with ranges per anchor)")
     dm.prepare_data()  # simulated data: generated here
@@ -139,9 +137,9 @@ def _fit_stages(stages: dict) -> list[str]:
     return [s for s, spec in stages.items() if spec["task"] == "fit" and spec["ckpt_path"] is None]
 
 
-def _scores(folder: Path, stage: str | None) -> dict[str, float]:
-    path = folder / (stage or ".") / "metrics.json"
-    metrics = json.loads(path.read_text())
+def _scores(folder: Path) -> dict[str, float]:
+    """The per-sequence RMSE of the run in ``folder`` (its metrics.json)."""
+    metrics = json.loads((folder / "metrics.json").read_text())
     return {k: float(v) for k, v in metrics.items() if k.startswith(("test/rmse/", "test/rmse_cm/"))}
 
 
@@ -245,10 +243,10 @@ def robustness(cfg: DictConfig):
                 failed[scen["name"]] = why
                 print(f"[uloc] robustness: scenario {scen['name']} failed: {why}", flush=True)
                 continue
-            scored = {name: _scores(folder, None)}
+            scored = {name: _scores(folder)}
             if learner is not None:
                 src = Path(reuse[learner]) if learner in reuse and scen["name"] == "clean" else folder / learner
-                scored[f"{learner} alone"] = _scores(src.parent, src.name) if src.is_dir() else {}
+                scored[f"{learner} alone"] = _scores(src) if src.is_dir() else {}
             for est, metrics in scored.items():
                 for key, value in metrics.items():
                     rows.append({"scenario": scen["name"], "kind": scen["kind"], "severity": scen["severity"],

@@ -211,7 +211,7 @@ def _stage_overrides(cfg, stage: str, spec: dict, folder: Path, run_dir: Path, o
     """(task, overrides) of one stage: its own, its extra, its inputs, then the run's seed,
     experiment, logger and the stage's folder."""
     task = spec["task"]
-    own = [o.replace("{run_dir}", str(run_dir)) for o in spec["overrides"] + spec["extra"]]
+    own = own_overrides(spec, run_dir)
     root = cfg.get("data_root")
     if spec["ckpt_path"] is not None:  # a trained learner: test its checkpoint instead of fitting
         task, own = "test", [f"ckpt_path={spec['ckpt_path']}"] + ([f"data_root={root}"] if root else [])
@@ -230,6 +230,16 @@ def _stage_overrides(cfg, stage: str, spec: dict, folder: Path, run_dir: Path, o
     own += fold_overrides(cfg)
     own += [f"seed={int(cfg.seed)}", f"experiment_name={experiment}", f"logger={_logger_choice(cfg)}"]
     return task, own
+
+
+def own_overrides(spec: dict, run_dir: Path) -> list[str]:
+    """A stage's ``overrides`` then ``extra`` (a :func:`check_recipe` stage), ``{run_dir}`` replaced."""
+    return [o.replace("{run_dir}", str(run_dir)) for o in spec["overrides"] + spec["extra"]]
+
+
+def stage_data(spec: dict, run_dir: Path, output_dir: Path) -> DictConfig:
+    """The data config a stage composes with its own overrides, for a recipe run in ``run_dir``."""
+    return _compose(spec["task"], [*own_overrides(spec, run_dir), f"paths.output_dir={output_dir}"]).data
 
 
 def current_fold(cfg) -> dict | None:
