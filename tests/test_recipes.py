@@ -56,6 +56,32 @@ def test_noise_and_nlos_bias_on_heard_ranges_only():
     assert torch.equal(biased[~heard], x[~heard])
 
 
+def test_anchor_faults_hold_for_the_whole_window_and_every_tag():
+    torch.manual_seed(0)
+    tags, anchors = 2, 5
+    x = ranges(batch=400, n=tags * anchors)
+    heard = x > 0
+    per_anchor = x.view(400, 20, tags, anchors)
+    dead = RangeAugment(anchor_dead=0.2)(x, tags * anchors, num_tags=tags).view(400, 20, tags, anchors)
+    silent = (dead == 0).all(dim=(1, 2)) & (per_anchor > 0).any(dim=(1, 2))  # (B, A) killed anchors
+    assert silent.float().mean().item() == pytest.approx(0.2, abs=0.03)
+    alive = ~silent[:, None, None, :].expand_as(dead)
+    assert torch.equal(dead[alive], per_anchor[alive])  # the other anchors untouched
+    biased = RangeAugment(anchor_bias=0.3, anchor_bias_max=1.0)(x, tags * anchors, num_tags=tags)
+    d = (biased - x).view(400, 20, tags, anchors)
+    h = heard.view(400, 20, tags, anchors)
+    assert torch.equal(d[~h], torch.zeros_like(d[~h]))
+    for w in range(50):  # one offset per window and anchor, the same for both tags and all rows
+        for a in range(anchors):
+            v = d[w, :, :, a][h[w, :, :, a]]
+            assert v.numel() == 0 or (v - v[0]).abs().max().item() < 1e-5
+    offsets = d.masked_fill(~h, 0).abs().amax(dim=(1, 2))
+    assert (offsets > 0).float().mean().item() == pytest.approx(0.3, abs=0.03)
+    assert offsets.max().item() <= 1.0 + 1e-5
+    with pytest.raises(ValueError, match="multiple of num_tags"):
+        RangeAugment(anchor_dead=0.1)(x, 9, num_tags=2)
+
+
 def test_only_range_columns_change_and_power_follows_a_drop():
     torch.manual_seed(0)
     n = 4
@@ -76,17 +102,18 @@ def test_fit_with_augmentation_trains_and_never_augments_evaluation(tmp_path, mo
     calls = []
     original = RangeAugment.__call__
 
-    def spy(self, x, n, floor=None):
-        calls.append(n)
-        return original(self, x, n, floor)
+    def spy(self, x, n, floor=None, num_tags=1):
+        calls.append((n, num_tags))
+        return original(self, x, n, floor, num_tags)
 
     monkeypatch.setattr(RangeAugment, "__call__", spy)
     cfg = compose_cfg(tmp_path, ["model=gru", *TINY_SIM, "logger=none", "model.augment.range_dropout=0.1",
-                                 "model.augment.range_noise=0.2"])
+                                 "model.augment.range_noise=0.2", "model.augment.anchor_dead=0.1"])
     metrics, objects = fit(cfg)
     model = objects["model"]
     assert len(calls) == objects["trainer"].global_step > 0  # once per training batch, never in val/test
-    assert set(calls) == {model.hparams.range_inputs} and model.hparams.range_inputs == model.hparams.input_dim
+    assert set(calls) == {(model.hparams.range_inputs, model.hparams.num_tags)}
+    assert model.hparams.range_inputs == model.hparams.input_dim
     assert metrics["test/rmse"] == metrics["test/rmse"]
 
 

@@ -153,7 +153,8 @@ class UWBLocalizer(L.LightningModule):
             return x
         n = self.hparams.range_inputs or self.hparams.input_dim
         raw = x * self.x_span + self.x_min
-        return self.scale_x(self.augment(raw, n, floor=self.x_min))
+        return self.scale_x(self.augment(raw, n, floor=self.x_min,
+                                         num_tags=self.hparams.num_tags if self.hparams.range_inputs else 1))
 
     def training_step(self, batch, batch_idx):
         pred, var = self.split_output(self(self.augmented(batch["x"])))
