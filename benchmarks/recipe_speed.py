@@ -12,7 +12,9 @@
 * online: the localizer of ``recipe=mcd_best_online`` (:mod:`uloc.tasks.localizer`: the learner
   from ``--ckpt`` and GO online, as ``predict recipe=mcd_best_online --stream`` runs it) over the
   first ``--rows`` rows of ntu_day_02 on one thread: the per-row latency (median, p99), the
-  learner's step included where the localizer asks for it (``go.online_learner``).
+  learner's step included where the localizer asks for it (``go.online_learner``), with the
+  learner compiled (``predict ... stream_compile=true``, the real-time setting) and, side by side
+  in the same run, eager (``online_ms_*_eager``).
 
 ``--json`` prints one JSON line with ``offline_s_scipy``, ``offline_s_gtsam``,
 ``online_ms_median``, ``online_ms_p99`` (and the per-sequence RMSE). These VMs drift by 20-30 %
@@ -65,12 +67,22 @@ def _online(rows: int, ckpt: str | None) -> dict:
             raise SystemExit("--ckpt <the learner's checkpoint> is needed for the online latency (learner included)")
         loc, dm, _ = localizer.from_recipe(cfg.recipe, ckpt)
     seq = next(s for s in dm.load_sequences("test") if s.name == "ntu_day_02").slice(0, rows)
-    _, health, latency = localizer.run_file(loc, dm, seq)
-    ms = 1000 * latency[loc.layout.seq_len:]
+    result = {}
+    for suffix in ("_eager", ""):  # eager first, then the same localizer with its learner compiled
+        if suffix == "":
+            result["online_learner_compiled"] = loc.compile_learner()
+            if not result["online_learner_compiled"]:  # no compiler: the eager figures are the localizer's
+                result.update(online_ms_median=result["online_ms_median_eager"],
+                              online_ms_p99=result["online_ms_p99_eager"])
+                break
+        _, health, latency = localizer.run_file(loc, dm, seq)
+        ms = 1000 * latency[loc.layout.seq_len:]
+        result[f"online_ms_median{suffix}"] = round(float(np.median(ms)), 3)
+        result[f"online_ms_p99{suffix}"] = round(float(np.percentile(ms, 99)), 3)
     asked = sum(h["source"] == "learner" for h in health)
-    return {"online_ms_median": round(float(np.median(ms)), 3), "online_ms_p99": round(float(np.percentile(ms, 99)), 3),
-            "online_rows": len(ms), "online_rows_on_learner": asked, "online_learner": loc.go_cfg.online_learner,
-            "online_restarts": int(sum(h["restarted"] for h in health))}
+    result.update({"online_rows": len(ms), "online_rows_on_learner": asked, "online_learner": loc.go_cfg.online_learner,
+                   "online_restarts": int(sum(h["restarted"] for h in health))})
+    return result
 
 
 def main(argv=None) -> int:

@@ -38,14 +38,17 @@ def test_bundle_round_trip_without_the_training_data(tmp_path):
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     (elsewhere / "mine.csv").write_text(csv.read_text())
-    res = run_cli(["predict", f"bundle={tmp_path / 'bundle'}", "input=mine.csv", "out=bundle.csv", "--stream"],
+    res = run_cli(["predict", f"bundle={tmp_path / 'bundle'}", "input=mine.csv", "out=bundle.csv", "--stream",
+                   "stream_compile=true"],  # the learner compiled, as a real-time localizer runs it
                   elsewhere, env_extra={"ULOC_DATA_DIR": str(tmp_path / "absent")})
     assert res.returncode == 0, res.stderr[-3000:]
+    assert "compiling the learner failed" not in res.stderr
     a, b = pd.read_csv(tmp_path / "inproc.csv"), pd.read_csv(elsewhere / "bundle.csv")
     assert len(a) == len(pd.read_csv(csv)) and list(a.columns) == list(b.columns)
     assert {"pred_pt0x", "pred_midz", "anchors_heard", "source", "restarted"} <= set(a.columns)
     pred = [c for c in a.columns if c.startswith("pred_")]
-    np.testing.assert_allclose(a[pred].to_numpy(), b[pred].to_numpy(), atol=1e-6)
+    # compiled kernels sum in another order: float32 rounding, not another result
+    np.testing.assert_allclose(a[pred].to_numpy(), b[pred].to_numpy(), atol=1e-3)
     assert (a.source == b.source).all() and set(a.source) <= {"ranges", "learner", "motion"}
     rmse = float(next(ln for ln in res.stdout.splitlines() if "RMSE against" in ln).split(":")[-1].split()[0])
     assert rmse < 2.0  # the simulator's test drive, within its 0.1 m range noise's reach

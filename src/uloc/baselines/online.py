@@ -23,8 +23,12 @@ Every row also feeds the anchor monitor (:class:`~uloc.baselines.health.AnchorMo
 across restarts): which anchors look dead or biased; with ``go.online_bias_correction`` the
 ranges of an anchor flagged biased enter the graph less its bias estimate.
 
-Anchors are keys held by ``NonlinearEqualityPoint3`` whose timestamps are renewed each row, so
-the smoother never marginalizes them. Restarts: a row whose update fails (GTSAM's fixed-lag
+With ``go.online_ranges=anchor_keys`` the anchors are keys held by ``NonlinearEqualityPoint3``
+whose timestamps are renewed each row, so the smoother never marginalizes them; every row's
+range factors then share these keys, which sit in the root of iSAM2's tree, and each update
+re-factors it. With ``fixed`` a range is a ``PseudorangeFactor`` to the anchor's known position
+with a clock key of its row pinned at zero (a prior of 1e-12 s, 0.3 mm of range): the same
+residual, and no key shared across rows. Restarts: a row whose update fails (GTSAM's fixed-lag
 smoother has known marginalization failures) and a track that lost every anchor for longer than
 ``go.online_reset`` seconds start a new smoother from the row's own estimate (multilateration
 with >= 3 anchors, else the learner's, else the last position); each restart is counted.
@@ -48,6 +52,10 @@ try:
     import gtsam
 except ImportError:  # pragma: no cover
     gtsam = None
+
+
+# a row's clock key (go.online_ranges=fixed) held at zero: 1e-12 s is 0.3 mm of range
+_CLOCK_PIN = None if gtsam is None else gtsam.noiseModel.Isotropic.Sigma(1, 1e-12)
 
 
 def _zeros(keys) -> gtsam.Values:
@@ -88,12 +96,13 @@ class OnlineGO:
     def _start(self):
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(0.01)
-        params.relinearizeSkip = 1
+        params.relinearizeSkip = int(self.cfg.online_relinearize_skip)
         self.smoother = gtsam.IncrementalFixedLagSmoother(float(self.cfg.online_lag), params)
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        for a, p in enumerate(self.anchors):
-            graph.add(gtsam.NonlinearEqualityPoint3(anchor_key(a), p))
-            values.insert(anchor_key(a), p)
+        if self.cfg.online_ranges == "anchor_keys":
+            for a, p in enumerate(self.anchors):
+                graph.add(gtsam.NonlinearEqualityPoint3(anchor_key(a), p))
+                values.insert(anchor_key(a), p)
         self._pending = (graph, values)
         self._learned.clear()  # the learner's offsets from the track that ended
         self._track: list[int] = []  # the rows (key bases) in the current smoother, oldest first
@@ -206,13 +215,21 @@ class OnlineGO:
                 rel = np.where(got, at, rel)
                 self.place_found += int(got.sum())
         sigma = cfg.sigma_range * rel
+        fixed = cfg.online_ranges == "fixed"
+        if fixed:  # the row's clock key, pinned: the pseudorange is then the range
+            clock = gtsam.symbol("c", row)
+            values.insert(clock, 0.0)
+            graph.add(gtsam.PriorFactorDouble(clock, 0.0, _CLOCK_PIN))
         for j, (k, a) in enumerate(np.argwhere(heard)):
             if not keep[j]:
                 continue
             noise = robust(gtsam.noiseModel.Isotropic.Sigma(1, float(sigma[k, a] / self.scale[a])), cfg.loss,
                            cfg.f_scale)
-            graph.add(gtsam.RangeFactor3(keys[k], anchor_key(int(a)),
-                                         float((ranges[k, a] - self.offset[a]) / self.scale[a]), noise))
+            measured = float((ranges[k, a] - self.offset[a]) / self.scale[a])
+            if fixed:
+                graph.add(gtsam.PseudorangeFactor(keys[k], clock, measured, self.anchors[a], 0.0, noise))
+            else:
+                graph.add(gtsam.RangeFactor3(keys[k], anchor_key(int(a)), measured, noise))
         if n == 2 and cfg.lever is not None:
             graph.add(gtsam.RangeFactor3(keys[0], keys[1], cfg.lever, gtsam.noiseModel.Isotropic.Sigma(1, cfg.sigma_lever)))
         prev = self._track[-2:]
@@ -245,7 +262,10 @@ class OnlineGO:
             for k in range(n):
                 graph.add(gtsam.PriorFactorPoint3(keys[k], np.asarray(init[k], float), noise))
         stamps = {kk: float(t) for kk in keys}
-        stamps.update({anchor_key(a): float(t) for a in range(len(self.anchors))})  # never marginalized
+        if fixed:
+            stamps[clock] = float(t)
+        else:
+            stamps.update({anchor_key(a): float(t) for a in range(len(self.anchors))})  # never marginalized
         try:
             self.smoother.update(graph, values, stamps)
             est = np.stack([self.smoother.calculateEstimatePoint3(kk) for kk in keys])

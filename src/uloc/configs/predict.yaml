@@ -27,7 +27,9 @@ stream: false
 # window: the batch-mode result at every row once seq_len rows are in (exact);
 # recurrent: one Mamba state, unbounded context (Mamba with pos_embedding=none only)
 stream_mode: window
-# torch.compile the per-row step (the first row then takes seconds; eager if compiling fails)
+# torch.compile the per-row step (the first row then takes seconds; eager if compiling fails);
+# with recipe= or bundle=, the localizer's learner, compiled before the first row (tens of seconds
+# on 2 cores; ~5x faster per window after, docs/experiments.md): what a real-time localizer wants
 stream_compile: false
 # windows per forward pass in batch mode
 batch_size: 512

@@ -20,7 +20,9 @@ the training data nor the checkpoint, and both routes give the same estimates.
 from __future__ import annotations
 
 import json
+import logging
 import time
+import warnings
 from collections import deque
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -36,6 +38,8 @@ from uloc.baselines.online import OnlineGO
 from uloc.baselines.ranging import PlaceModel, RangeModel
 from uloc.errors import ULocError
 from uloc.evaluation.site import Site
+
+log = logging.getLogger("uloc")
 
 BUNDLE_VERSION = 1
 FILES = ("bundle.json", "learner.pt2", "site.yaml", "ranging.npz", "ground.npz")
@@ -73,6 +77,29 @@ class Localizer:
         self.online = OnlineGO(self.site.anchors, self.go_cfg, len(self.layout.tag_index), ground=self.ground,
                                dt_typical=self.dt_typical, place=self.place)
 
+
+    def compile_learner(self) -> bool:
+        """Run the learner through ``torch.compile`` (inductor fuses the scan's loop over the
+        window into C++ kernels: on 2 EPYC cores ~5x faster per window than eager, see
+        docs/experiments.md), compiling now on a zero window so that no row pays for it (tens of
+        seconds on 2 cores). Where compiling fails (no C++ compiler) the learner stays eager, with
+        one warning. True if compiled."""
+        n_inputs = len(self.layout.tag_index) * self.layout.n_anchors * (1 if self.layout.features == "ranges" else 3)
+        window = torch.zeros(1, self.layout.seq_len, n_inputs)
+        eager = self.learner
+        try:
+            compiled = torch.compile(eager, dynamic=False)
+            t0 = time.perf_counter()
+            with torch.no_grad():
+                compiled(window)
+            log.info("localizer: learner compiled in %.0f s", time.perf_counter() - t0)
+        except Exception as exc:  # no compiler: the eager learner gives the same numbers, slower
+            warnings.warn(f"localizer: compiling the learner failed ({type(exc).__name__}: "
+                          f"{str(exc).splitlines()[0][:120] if str(exc) else ''}); running it eagerly",
+                          RuntimeWarning, stacklevel=2)
+            return False
+        self.learner = compiled
+        return True
 
     # -- frames -------------------------------------------------------------------------
     def _to_g(self, p):

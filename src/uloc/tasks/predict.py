@@ -162,6 +162,8 @@ def _predict_localizer(cfg: DictConfig) -> tuple[dict[str, float], dict]:
         raise ULocError(f"input {path}: file not found")
     seq = dm.read_file(path)
     localizer.check_file(loc, seq, path)
+    if cfg.get("stream_compile"):
+        loc.compile_learner()
     site = cfg.get("site") or localizer.site_of(path)  # given, or the file's own in the data layout
     if site is not None:
         localizer.check_site(loc, site)
