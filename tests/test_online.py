@@ -127,11 +127,11 @@ def test_the_jump_check_follows_a_moving_vehicle():
 
 
 def test_fixed_anchor_ranges_give_the_anchor_key_estimates():
-    """go.online_ranges=fixed (a pseudorange to the known anchor, its row's clock pinned) is the
+    """go.gtsam_ranges=fixed (a pseudorange to the known anchor, its row's clock pinned) is the
     same graph as range factors to held anchor keys: the same track within 1 cm."""
     _, anchors, t, pos, ranges = simulate(rows=300, seed=3)
-    keys, _ = solve_online(GOProblem(t, ranges, anchors), replace(CFG, online_ranges="anchor_keys").check())
-    fixed, _ = solve_online(GOProblem(t, ranges, anchors), replace(CFG, online_ranges="fixed").check())
+    keys, _ = solve_online(GOProblem(t, ranges, anchors), replace(CFG, gtsam_ranges="anchor_keys").check())
+    fixed, _ = solve_online(GOProblem(t, ranges, anchors), replace(CFG, gtsam_ranges="fixed").check())
     assert not np.array_equal(fixed, keys)  # two graphs, not one run twice
     assert np.abs(fixed - keys).max() < 0.01
     assert rmse_mid(fixed, pos) < 0.5

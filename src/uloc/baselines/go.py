@@ -57,10 +57,10 @@ class GOConfig:
     # online: the ranges of an anchor that the anchor monitor (uloc.baselines.health) flags as
     # biased are corrected by its bias estimate before they enter the graph
     online_bias_correction: bool = _DEFAULTS["online_bias_correction"]
-    # online: a range as "anchor_keys" (RangeFactor3 to the anchor's key, held fixed) or "fixed"
-    # (PseudorangeFactor to the anchor's known position with a per-row clock key pinned at 0: no
-    # key shared by every row, so the smoother's tree stays a chain)
-    online_ranges: str = _DEFAULTS["online_ranges"]
+    # GTSAM (batch and online): a range as "anchor_keys" (RangeFactor3 to the anchor's key, held
+    # fixed) or "fixed" (PseudorangeFactor to the anchor's known position with a per-step clock
+    # key pinned at 0: no key shared by every step, so the online smoother's tree stays a chain)
+    gtsam_ranges: str = _DEFAULTS["gtsam_ranges"]
     # online: iSAM2 checks for relinearization every this many updates
     online_relinearize_skip: int = _DEFAULTS["online_relinearize_skip"]
     # GTSAM's stopping rule per round: the relative cost decrease below which it stops
@@ -210,8 +210,8 @@ class GOConfig:
             bad("online_learner", "choose every or prior")
         if not isinstance(self.online_bias_correction, bool):
             bad("online_bias_correction", "true or false")
-        if self.online_ranges not in ("anchor_keys", "fixed"):
-            bad("online_ranges", "choose anchor_keys or fixed")
+        if self.gtsam_ranges not in ("anchor_keys", "fixed"):
+            bad("gtsam_ranges", "choose anchor_keys or fixed")
         count("online_relinearize_skip", 1, "a number of updates >= 1")
         real("gtsam_tol", what="a fraction > 0")
         if self.loss not in LOSSES:

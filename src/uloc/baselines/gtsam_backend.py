@@ -4,9 +4,11 @@ GTSAM's Levenberg-Marquardt over the same sliding windows (with the stitch and t
 Every factor is one of GTSAM's own, so no Python runs per factor inside the solver (a Python
 ``CustomFactor`` costs ~300x: docs/gtsam.md in the shared docs):
 
-- ranges: ``RangeFactor3`` between a tag's position key and its anchor's key (the anchor held by
-  ``NonlinearEqualityPoint3``), measured ``(range - offset) / scale`` with sigma ``sigma /
-  scale``, the robust loss as GTSAM's own m-estimator (``noiseModel.Robust``: Huber or Cauchy with
+- ranges (``go.gtsam_ranges``): ``fixed``, a ``PseudorangeFactor`` from a tag's position key to
+  its anchor's known position with the step's clock key pinned at zero (so the pseudorange is the
+  range, and no key is shared by every step), or ``anchor_keys``, a ``RangeFactor3`` between the
+  position key and its anchor's key (held by ``NonlinearEqualityPoint3``); measured ``(range -
+  offset) / scale`` with sigma ``sigma / scale``, the robust loss as GTSAM's own m-estimator (``noiseModel.Robust``: Huber or Cauchy with
   threshold ``f_scale`` sigmas); the outlier gate's rounds leave out the ranges whose residual at
   the last solution exceeds ``outlier_gate`` m (a redescending stage);
 - the lever: ``RangeFactor3`` between the two tags' keys;
@@ -24,6 +26,8 @@ m-estimators reweighting inside the solver), then ``gate_iters`` gated rounds. F
 """
 
 from __future__ import annotations
+
+import functools
 
 import numpy as np
 
@@ -48,13 +52,26 @@ def anchor_key(a: int) -> int:
     return gtsam.symbol("a", a)
 
 
+def clock_key(i: int) -> int:
+    """The clock key of step (or row) ``i`` of a graph whose ranges go to fixed anchors."""
+    return gtsam.symbol("c", i)
+
+
+# a clock key pinned at zero: 1e-12 s is 0.3 mm of range (a PseudorangeFactor's clock is in s)
+CLOCK_PIN = None if gtsam is None else gtsam.noiseModel.Isotropic.Sigma(1, 1e-12)
+
+
+@functools.lru_cache(maxsize=16)
+def _m_estimator(loss: str, k: float):
+    """One m-estimator object per (loss, threshold), shared by the noise models (they only read it)."""
+    return (gtsam.noiseModel.mEstimator.Huber if loss == "huber" else gtsam.noiseModel.mEstimator.Cauchy).Create(k)
+
+
 def robust(base, loss: str, k: float):
     """``base`` with the range factors' m-estimator (``go.loss``: huber | cauchy, threshold ``k``
     sigmas; linear: ``base`` itself)."""
-    if loss == "huber":
-        return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(k), base)
-    if loss == "cauchy":
-        return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(k), base)
+    if loss in ("huber", "cauchy"):
+        return gtsam.noiseModel.Robust.Create(_m_estimator(loss, float(k)), base)
     return base
 
 
@@ -106,8 +123,13 @@ class _Graph:
         for i in range(T * n):
             zero.insert(key(i), np.zeros(3))
         self.zero = zero
-        for a, anchor in enumerate(window.anchors):
-            static.add(gtsam.NonlinearEqualityPoint3(anchor_key(a), np.asarray(anchor, float)))
+        self.fixed = cfg.gtsam_ranges == "fixed"
+        if self.fixed:  # a pinned clock key per step: pseudoranges to the known anchors are ranges
+            for t in range(T):
+                static.add(gtsam.PriorFactorDouble(clock_key(t), 0.0, CLOCK_PIN))
+        else:
+            for a, anchor in enumerate(window.anchors):
+                static.add(gtsam.NonlinearEqualityPoint3(anchor_key(a), np.asarray(anchor, float)))
         if n == 2 and cfg.lever is not None:
             lever = gtsam.noiseModel.Isotropic.Sigma(1, cfg.sigma_lever)
             for t in range(T):
@@ -154,7 +176,11 @@ class _Graph:
         cfg, graph = self.cfg, gtsam.NonlinearFactorGraph()
         for (t, k, a), z, s in zip(self.heard[keep], self.measured[keep], self.sigma[keep], strict=True):
             noise = robust(gtsam.noiseModel.Isotropic.Sigma(1, float(s)), cfg.loss, cfg.f_scale)
-            graph.add(gtsam.RangeFactor3(key(self.keys[t, k]), anchor_key(int(a)), float(z), noise))
+            if self.fixed:
+                graph.add(gtsam.PseudorangeFactor(key(self.keys[t, k]), clock_key(int(t)), float(z),
+                                                  self.w.anchors[a], 0.0, noise))
+            else:
+                graph.add(gtsam.RangeFactor3(key(self.keys[t, k]), anchor_key(int(a)), float(z), noise))
         return graph
 
     def round_graph(self, P: np.ndarray, gate: bool) -> gtsam.NonlinearFactorGraph:
@@ -188,8 +214,12 @@ class _Graph:
         flat = apart(P, self.cfg.lever).reshape(-1, 3)
         for i in range(len(flat)):
             values.insert(key(i), np.asarray(flat[i], float))
-        for a, anchor in enumerate(self.w.anchors):
-            values.insert(anchor_key(a), np.asarray(anchor, float))
+        if self.fixed:
+            for t in range(self.T):
+                values.insert(clock_key(t), 0.0)
+        else:
+            for a, anchor in enumerate(self.w.anchors):
+                values.insert(anchor_key(a), np.asarray(anchor, float))
         return values
 
     def positions(self, values: gtsam.Values) -> np.ndarray:

@@ -23,7 +23,7 @@ Every row also feeds the anchor monitor (:class:`~uloc.baselines.health.AnchorMo
 across restarts): which anchors look dead or biased; with ``go.online_bias_correction`` the
 ranges of an anchor flagged biased enter the graph less its bias estimate.
 
-With ``go.online_ranges=anchor_keys`` the anchors are keys held by ``NonlinearEqualityPoint3``
+With ``go.gtsam_ranges=anchor_keys`` the anchors are keys held by ``NonlinearEqualityPoint3``
 whose timestamps are renewed each row, so the smoother never marginalizes them; every row's
 range factors then share these keys, which sit in the root of iSAM2's tree, and each update
 re-factors it. With ``fixed`` a range is a ``PseudorangeFactor`` to the anchor's known position
@@ -43,7 +43,7 @@ import numpy as np
 
 from uloc.baselines.factors import range_residuals
 from uloc.baselines.geometry import multilaterate
-from uloc.baselines.gtsam_backend import anchor_key, apart, constant_velocity, height, key, robust
+from uloc.baselines.gtsam_backend import CLOCK_PIN, anchor_key, apart, clock_key, constant_velocity, height, key, robust
 from uloc.baselines.health import AnchorMonitor
 
 log = logging.getLogger("uloc")
@@ -52,10 +52,6 @@ try:
     import gtsam
 except ImportError:  # pragma: no cover
     gtsam = None
-
-
-# a row's clock key (go.online_ranges=fixed) held at zero: 1e-12 s is 0.3 mm of range
-_CLOCK_PIN = None if gtsam is None else gtsam.noiseModel.Isotropic.Sigma(1, 1e-12)
 
 
 def _zeros(keys) -> gtsam.Values:
@@ -99,7 +95,7 @@ class OnlineGO:
         params.relinearizeSkip = int(self.cfg.online_relinearize_skip)
         self.smoother = gtsam.IncrementalFixedLagSmoother(float(self.cfg.online_lag), params)
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        if self.cfg.online_ranges == "anchor_keys":
+        if self.cfg.gtsam_ranges == "anchor_keys":
             for a, p in enumerate(self.anchors):
                 graph.add(gtsam.NonlinearEqualityPoint3(anchor_key(a), p))
                 values.insert(anchor_key(a), p)
@@ -215,11 +211,11 @@ class OnlineGO:
                 rel = np.where(got, at, rel)
                 self.place_found += int(got.sum())
         sigma = cfg.sigma_range * rel
-        fixed = cfg.online_ranges == "fixed"
+        fixed = cfg.gtsam_ranges == "fixed"
         if fixed:  # the row's clock key, pinned: the pseudorange is then the range
-            clock = gtsam.symbol("c", row)
+            clock = clock_key(row)
             values.insert(clock, 0.0)
-            graph.add(gtsam.PriorFactorDouble(clock, 0.0, _CLOCK_PIN))
+            graph.add(gtsam.PriorFactorDouble(clock, 0.0, CLOCK_PIN))
         for j, (k, a) in enumerate(np.argwhere(heard)):
             if not keep[j]:
                 continue
