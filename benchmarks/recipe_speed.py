@@ -14,7 +14,8 @@
   first ``--rows`` rows of ntu_day_02 on one thread: the per-row latency (median, p99), the
   learner's step included where the localizer asks for it (``go.online_learner``), with the
   learner compiled (``predict ... stream_compile=true``, the real-time setting) and, side by side
-  in the same run, eager (``online_ms_*_eager``).
+  in the same run, eager (``online_ms_*_eager``) and compiled with the ranges to anchor keys
+  instead of fixed anchors (``online_ms_*_anchor_keys``, ``go.gtsam_ranges``).
 
 ``--json`` prints one JSON line with ``offline_s_scipy``, ``offline_s_gtsam``,
 ``online_ms_median``, ``online_ms_p99`` (and the per-sequence RMSE). These VMs drift by 20-30 %
@@ -24,6 +25,7 @@ within minutes: compare the two back ends only within one run.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -80,6 +82,14 @@ def _online(rows: int, ckpt: str | None) -> dict:
         result[f"online_ms_median{suffix}"] = round(float(np.median(ms)), 3)
         result[f"online_ms_p99{suffix}"] = round(float(np.percentile(ms, 99)), 3)
     asked = sum(h["source"] == "learner" for h in health)
+    # the same compiled localizer with the ranges to anchor keys (go.gtsam_ranges=anchor_keys), side by side
+    fixed_cfg = loc.go_cfg
+    loc.go_cfg = dataclasses.replace(fixed_cfg, gtsam_ranges="anchor_keys").check()
+    _, _, latency = localizer.run_file(loc, dm, seq)
+    loc.go_cfg = fixed_cfg
+    ms_keys = 1000 * latency[loc.layout.seq_len:]
+    result.update(online_ms_median_anchor_keys=round(float(np.median(ms_keys)), 3),
+                  online_ms_p99_anchor_keys=round(float(np.percentile(ms_keys, 99)), 3))
     result.update({"online_rows": len(ms), "online_rows_on_learner": asked, "online_learner": loc.go_cfg.online_learner,
                    "online_restarts": int(sum(h["restarted"] for h in health))})
     return result

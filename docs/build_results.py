@@ -58,6 +58,7 @@ GROUPS = {
     "cv_go": (["results/2026-12-21/cv_go_seed*.json"], None),
     "calibrated": (["results/2026-12-21/mcd_best_calibrated_seed*.json"], None),
     "robust_online": (["results/2026-12-21/robustness_mcd_best_online_seed*.json"], None),
+    "robust_faults": (["results/2026-12-21/robustness_mcd_robust_online_seed*.json"], None),
     "ronet_cosine150": (["results/2026-12-14/ronet_mamba_cosine150_seed*.json"], None),
     "ronet_cosine60": (["results/2026-12-14/ronet_mamba_cosine60_seed*.json"], None),
     "ronet_bilstm_cosine30": (["results/2026-12-14/ronet_bilstm_cosine30_seed*.json"], None),
@@ -260,19 +261,42 @@ def _scenarios(metrics: dict) -> list[str]:
     return list(dict.fromkeys(k.split("/")[2] for k in metrics if k.startswith("test/rmse/") and k.count("/") >= 3))
 
 
-def mcd_robustness() -> str:
-    """robustness of recipe=mcd_best_online (seed 0's learner): per scenario the recipe's RMSE per
-    test sequence, its worst ratio to the clean run, and the learner alone's mean over them."""
-    rob = group("robust_online")
-    m = rob.per_seed[rob.seeds[0]] if rob.seeds else next(iter(rob.per_seed.values()))
+def _first_seed(name: str) -> dict:
+    g = group(name)
+    return g.per_seed[g.seeds[0]] if g.seeds else next(iter(g.per_seed.values()))
+
+
+def _robustness(name: str, other: str | None = None, other_title: str = "") -> str:
+    """A robustness run (one seed's learner): per scenario the recipe's RMSE per test sequence,
+    its worst ratio to the clean run, the learner alone's mean over them (and the same two for
+    ``other``'s run, side by side)."""
+    m = _first_seed(name)
+    o = _first_seed(other) if other else None
     head = ["scenario"] + list(MCD) + ["worst × clean", "learner alone, mean"]
+    if o is not None:
+        head += [f"{other_title}: worst × clean", f"{other_title}: learner alone, mean"]
+
+    def summary(d: dict, scen: str) -> list[str]:
+        if f"test/rmse/{scen}/{MCD[0]}" not in d:
+            return ["–", "–"]
+        ratio = max(d[f"test/rmse/{scen}/{q}"] / d[f"test/rmse/clean/{q}"] for q in MCD)
+        return [f"{ratio:.2f}", f"{sum(d[f'test/rmse/{scen}/{q}/learner'] for q in MCD) / len(MCD):.2f}"]
+
     rows = []
     for scen in _scenarios(m):
-        own = [m[f"test/rmse/{scen}/{q}"] for q in MCD]
-        ratio = max(v / m[f"test/rmse/clean/{q}"] for v, q in zip(own, MCD, strict=True))
-        learner = sum(m[f"test/rmse/{scen}/{q}/learner"] for q in MCD) / len(MCD)
-        rows.append([scen] + [f"{v:.2f}" for v in own] + [f"{ratio:.2f}", f"{learner:.2f}"])
+        rows.append([scen] + [f"{m[f'test/rmse/{scen}/{q}']:.2f}" for q in MCD] + summary(m, scen)
+                    + (summary(o, scen) if o is not None else []))
     return table(head, rows)
+
+
+def mcd_robustness() -> str:
+    """robustness of recipe=mcd_best_online (seed 0's learner)."""
+    return _robustness("robust_online")
+
+
+def mcd_robustness_faults() -> str:
+    """robustness of recipe=mcd_robust_online (its seed 0 learner), beside mcd_best_online's."""
+    return _robustness("robust_faults", "robust_online", "mcd_best_online")
 
 
 def ronet_headline() -> str:
