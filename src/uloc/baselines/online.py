@@ -82,7 +82,10 @@ class OnlineGO:
         self.place_found = self.place_total = 0  # heard ranges given a place sigma, of all heard
         self.restarts = 0
         self.rows = 0  # rows seen
-        self._learned = deque(maxlen=2 * cfg.learned_jump_window + 1)
+        # the learner's offsets from the track over the last 2 learned_jump_window + 1 rows where it
+        # was asked: a ring buffer (a median needs no order; no stacking of small arrays per row)
+        self._offsets = np.full((2 * cfg.learned_jump_window + 1, n_tags, 3), np.nan)
+        self._n_offsets = 0
         self._history: deque = deque(maxlen=max(int(cfg.online_keep), 3))  # (row, t, positions)
         # which anchors look dead or biased, over the whole drive (a new track keeps it)
         self.monitor = AnchorMonitor(self.anchors, place)
@@ -100,7 +103,7 @@ class OnlineGO:
                 graph.add(gtsam.NonlinearEqualityPoint3(anchor_key(a), p))
                 values.insert(anchor_key(a), p)
         self._pending = (graph, values)
-        self._learned.clear()  # the learner's offsets from the track that ended
+        self._n_offsets = 0  # the learner's offsets from the track that ended
         self._track: list[int] = []  # the rows (key bases) in the current smoother, oldest first
         self._held = 0  # rows in a row with the track held by geometry (>= 3 anchors)
         self._since_heard = 0.0
@@ -146,9 +149,9 @@ class OnlineGO:
         if learned is None:
             return None
         learned = np.asarray(learned, float)
-        if self.cfg.learned_jump is None or len(self._learned) < 3 or predicted is None:
+        if self.cfg.learned_jump is None or self._n_offsets < 3 or predicted is None:
             return learned
-        past = np.stack(self._learned)
+        past = self._offsets[:min(self._n_offsets, len(self._offsets))]
         known = np.isfinite(past).all(axis=(1, 2))  # the rows with every tag's offset
         if not known.any():
             return learned
@@ -284,7 +287,8 @@ class OnlineGO:
         self._history.append((row, t, est))
         self.monitor.update(t, observed, est)
         if raw is not None:  # the learner's offset from the track, for the jump check
-            self._learned.append(raw - est)
+            self._offsets[self._n_offsets % len(self._offsets)] = raw - est
+            self._n_offsets += 1
         return est
 
     def smoothed(self, lag: int) -> np.ndarray | None:
