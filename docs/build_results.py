@@ -59,6 +59,8 @@ GROUPS = {
     "calibrated": (["results/2026-12-21/mcd_best_calibrated_seed*.json"], None),
     "robust_online": (["results/2026-12-21/robustness_mcd_best_online_seed*.json"], None),
     "robust_faults": (["results/2026-12-21/robustness_mcd_robust_online_seed*.json"], None),
+    "run_robust": (["results/2026-12-21/mcd_robust_online_seed*.json"], None),
+    "run_robust_learner": (["results/2026-12-21/mcd_robust_online_learner_seed*.json"], None),
     "ronet_cosine150": (["results/2026-12-14/ronet_mamba_cosine150_seed*.json"], None),
     "ronet_cosine60": (["results/2026-12-14/ronet_mamba_cosine60_seed*.json"], None),
     "ronet_bilstm_cosine30": (["results/2026-12-14/ronet_bilstm_cosine30_seed*.json"], None),
@@ -289,6 +291,17 @@ def _robustness(name: str, other: str | None = None, other_title: str = "") -> s
     return table(head, rows)
 
 
+def mcd_robust_online() -> str:
+    """recipe=mcd_robust_online per seed beside recipe=mcd_best_online's same seeds (clean test split)."""
+    rob, alone, on = group("run_robust"), group("run_robust_learner"), group("run_online")
+    seeds = [s for s in rob.seeds if s in on.seeds]
+    head = (["sequence"] + [f"`mcd_robust_online`, seed {s}" for s in seeds] + [f"its learner alone, seed {s}" for s in seeds]
+            + [f"`mcd_best_online`, seed {s}" for s in seeds] + ["paper ULOC"])
+    rows = [[q] + [rob.seed(s, f"test/rmse/{q}") for s in seeds] + [alone.seed(s, f"test/rmse/{q}") for s in seeds]
+            + [on.seed(s, f"test/rmse/{q}") for s in seeds] + [f"{PAPER_MCD['ULOC'][q]:.2f}"] for q in MCD]
+    return table(head, rows)
+
+
 def mcd_robustness() -> str:
     """robustness of recipe=mcd_best_online (seed 0's learner)."""
     return _robustness("robust_online")
@@ -386,7 +399,7 @@ BLOCKS = {
                   "mcd-cv": mcd_cv},
     "docs/results.md": {"mcd-main": mcd_main, "mcd-best-seeds": mcd_best_seeds, "mcd-run": mcd_run_seeds,
                         "mcd-steps": mcd_steps, "mcd-online": mcd_online, "mcd-calibrated": mcd_calibrated,
-                        "mcd-robustness": mcd_robustness,
+                        "mcd-robustness": mcd_robustness, "mcd-robust-online": mcd_robust_online,
                         "ronet": ronet},
 }
 

@@ -24,11 +24,11 @@ across restarts): which anchors look dead or biased; with ``go.online_bias_corre
 ranges of an anchor flagged biased enter the graph less its bias estimate.
 
 With ``go.gtsam_ranges=anchor_keys`` the anchors are keys held by ``NonlinearEqualityPoint3``
-whose timestamps are renewed each row, so the smoother never marginalizes them; every row's
-range factors then share these keys, which sit in the root of iSAM2's tree, and each update
-re-factors it. With ``fixed`` a range is a ``PseudorangeFactor`` to the anchor's known position
-with a clock key of its row pinned at zero (a prior of 1e-12 s, 0.3 mm of range): the same
-residual, and no key shared across rows. Restarts: a row whose update fails (GTSAM's fixed-lag
+whose timestamps are renewed each row, so the smoother never marginalizes them, and every row's
+range factors share these keys. With ``fixed`` (the default) a range is a ``PseudorangeFactor``
+to the anchor's known position with a clock key of its row pinned at zero (a prior of 1e-12 s,
+0.3 mm of range): the same residual, and no key shared across rows (as accurate on the spatial
+hold-out; iSAM2's update takes as long in the localizer: docs/experiments.md). Restarts: a row whose update fails (GTSAM's fixed-lag
 smoother has known marginalization failures) and a track that lost every anchor for longer than
 ``go.online_reset`` seconds start a new smoother from the row's own estimate (multilateration
 with >= 3 anchors, else the learner's, else the last position); each restart is counted.

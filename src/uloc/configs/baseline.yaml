@@ -36,8 +36,8 @@ go:
                       # flagged and "corrected" on the clean drive (docs/experiments.md, 2026-12-21)
   gtsam_ranges: fixed  # fixed (PseudorangeFactor to the anchor's known position, a per-step clock key pinned at 0:
                       # no key shared by all steps) | anchor_keys (RangeFactor3 to a held anchor key); fixed chosen
-                      # on the spatial hold-out: online 4.427 against 4.435 m and faster, batch 1.121 m both
-                      # (docs/experiments.md) (gtsam, batch and online)
+                      # on the spatial hold-out: online 4.427 against 4.435 m, batch 1.121 m both; no faster in
+                      # the localizer (docs/experiments.md) (gtsam, batch and online)
   online_relinearize_skip: 1  # iSAM2 checks for relinearization every this many updates; 10 was 6 % worse on
                       # the spatial hold-out (docs/experiments.md) (online)
   gtsam_tol: 1.0e-5   # GTSAM's solver stops a round when the cost falls by less than this fraction; 1e-5 chosen

@@ -29,7 +29,7 @@ stream: false
 stream_mode: window
 # torch.compile the per-row step (the first row then takes seconds; eager if compiling fails);
 # with recipe= or bundle=, the localizer's learner, compiled before the first row (tens of seconds
-# on 2 cores; ~5x faster per window after, docs/experiments.md): what a real-time localizer wants
+# on 2 cores; ~3x faster per window after, docs/experiments.md): what a real-time localizer wants
 stream_compile: false
 # windows per forward pass in batch mode
 batch_size: 512

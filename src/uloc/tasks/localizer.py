@@ -80,7 +80,7 @@ class Localizer:
 
     def compile_learner(self) -> bool:
         """Run the learner through ``torch.compile`` (inductor fuses the scan's loop over the
-        window into C++ kernels: on 2 EPYC cores ~5x faster per window than eager, see
+        window into C++ kernels: on 2 EPYC cores ~3x faster per window than eager, see
         docs/experiments.md), compiling now on a zero window so that no row pays for it (tens of
         seconds on 2 cores). Where compiling fails (no C++ compiler) the learner stays eager, with
         one warning. True if compiled."""
