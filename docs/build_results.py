@@ -54,7 +54,7 @@ GROUPS = {
     "best": (["results/2026-12-14/mcd_go_power_place_prior_time_stitch_seed*.json"], None),
     "run_best": (["results/2026-12-20/mcd_best_seed*.json"], None),
     "run_go": (["results/2026-12-20/recipe_go_seed*.json"], None),
-    "run_online": (["results/2026-12-21/mcd_best_online_seed*.json"], None),
+    "run_online": (["results/2026-12-21/mcd_best_online_fixed_seed*.json"], None),
     "cv_go": (["results/2026-12-21/cv_go_seed*.json"], None),
     "calibrated": (["results/2026-12-21/mcd_best_calibrated_seed*.json"], None),
     "robust_online": (["results/2026-12-21/robustness_mcd_best_online_seed*.json"], None),

@@ -38,17 +38,14 @@ def test_bundle_round_trip_without_the_training_data(tmp_path):
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     (elsewhere / "mine.csv").write_text(csv.read_text())
-    res = run_cli(["predict", f"bundle={tmp_path / 'bundle'}", "input=mine.csv", "out=bundle.csv", "--stream",
-                   "stream_compile=true"],  # the learner compiled, as a real-time localizer runs it
+    res = run_cli(["predict", f"bundle={tmp_path / 'bundle'}", "input=mine.csv", "out=bundle.csv", "--stream"],
                   elsewhere, env_extra={"ULOC_DATA_DIR": str(tmp_path / "absent")})
     assert res.returncode == 0, res.stderr[-3000:]
-    assert "compiling the learner failed" not in res.stderr
     a, b = pd.read_csv(tmp_path / "inproc.csv"), pd.read_csv(elsewhere / "bundle.csv")
     assert len(a) == len(pd.read_csv(csv)) and list(a.columns) == list(b.columns)
     assert {"pred_pt0x", "pred_midz", "anchors_heard", "source", "restarted"} <= set(a.columns)
     pred = [c for c in a.columns if c.startswith("pred_")]
-    # compiled kernels sum in another order: float32 rounding, not another result
-    np.testing.assert_allclose(a[pred].to_numpy(), b[pred].to_numpy(), atol=1e-3)
+    np.testing.assert_allclose(a[pred].to_numpy(), b[pred].to_numpy(), atol=1e-6)
     assert (a.source == b.source).all() and set(a.source) <= {"ranges", "learner", "motion"}
     rmse = float(next(ln for ln in res.stdout.splitlines() if "RMSE against" in ln).split(":")[-1].split()[0])
     assert rmse < 2.0  # the simulator's test drive, within its 0.1 m range noise's reach
@@ -76,3 +73,44 @@ def test_a_bundle_refuses_another_layout_and_a_broken_folder(tmp_path):
     assert res.returncode == 1 and "ranging.npz missing" in res.stderr.strip().splitlines()[-1]
     res = run_cli_here(["predict", "bundle=nowhere", "input=fewer.csv"], tmp_path)
     assert res.stderr.strip().splitlines()[-1] == "uloc: error: bundle nowhere: not a folder"
+
+
+def _tiny_localizer(learner):
+    from uloc.baselines.go import GOConfig
+    from uloc.evaluation.site import Site
+    from uloc.tasks.localizer import Layout, Localizer
+
+    anchors = np.array([[0.0, 0, 2], [30, 0, 2], [0, 30, 2], [30, 30, 2]])
+    layout = Layout([0], 4, "ranges", 5, "gndtruth", {})
+    return Localizer(learner, layout, Site(anchors, np.eye(4)), GOConfig.plain(mode="online"), None, None, None, 0.05)
+
+
+@pytest.mark.parametrize("works", [True, False])
+def test_compile_learner_compiles_before_the_first_row_or_stays_eager(monkeypatch, works):
+    """compile_learner() wraps the learner with torch.compile and calls it once on a zero
+    window of the layout's shape (so no row pays the compile); where compiling fails the eager
+    learner stays, with one warning. (The compiled numbers themselves: torch's inductor, run by
+    the Mamba tests.)"""
+    import torch
+
+    calls = []
+
+    def learner(x):
+        calls.append(tuple(x.shape))
+        return torch.zeros(x.shape[0], 3)
+
+    def fake_compile(fn, dynamic=None):
+        assert dynamic is False
+        if not works:
+            raise RuntimeError("no C++ compiler")
+        return lambda x: fn(x) + 0
+
+    monkeypatch.setattr(torch, "compile", fake_compile)
+    loc = _tiny_localizer(learner)
+    if works:
+        assert loc.compile_learner() and loc.learner is not learner
+        assert calls == [(1, 5, 4)]  # the warm-up window: batch 1, seq_len rows, tags x anchors inputs
+    else:
+        with pytest.warns(RuntimeWarning, match="compiling the learner failed"):
+            assert not loc.compile_learner()
+        assert loc.learner is learner and calls == []
