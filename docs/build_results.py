@@ -400,6 +400,7 @@ BLOCKS = {
     "docs/results.md": {"mcd-main": mcd_main, "mcd-best-seeds": mcd_best_seeds, "mcd-run": mcd_run_seeds,
                         "mcd-steps": mcd_steps, "mcd-online": mcd_online, "mcd-calibrated": mcd_calibrated,
                         "mcd-robustness": mcd_robustness, "mcd-robust-online": mcd_robust_online,
+                        "mcd-robustness-faults": mcd_robustness_faults,
                         "ronet": ronet},
 }
 
