@@ -8,9 +8,10 @@ Every factor is one of GTSAM's own, so no Python runs per factor inside the solv
   its anchor's known position with the step's clock key pinned at zero (so the pseudorange is the
   range, and no key is shared by every step), or ``anchor_keys``, a ``RangeFactor3`` between the
   position key and its anchor's key (held by ``NonlinearEqualityPoint3``); measured ``(range -
-  offset) / scale`` with sigma ``sigma / scale``, the robust loss as GTSAM's own m-estimator (``noiseModel.Robust``: Huber or Cauchy with
-  threshold ``f_scale`` sigmas); the outlier gate's rounds leave out the ranges whose residual at
-  the last solution exceeds ``outlier_gate`` m (a redescending stage);
+  offset) / scale`` with sigma ``sigma / scale``, the robust loss as GTSAM's own m-estimator
+  (``noiseModel.Robust``: Huber or Cauchy with threshold ``f_scale`` sigmas); the outlier gate's
+  rounds leave out the ranges whose residual at the last solution exceeds ``outlier_gate`` m (a
+  redescending stage);
 - the lever: ``RangeFactor3`` between the two tags' keys;
 - the learned prior and the stitch: ``PriorFactorPoint3`` (the learned one with a Huber loss of
   ``learned_f_scale`` sigmas on its whitened distance);

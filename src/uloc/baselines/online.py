@@ -28,10 +28,12 @@ whose timestamps are renewed each row, so the smoother never marginalizes them, 
 range factors share these keys. With ``fixed`` (the default) a range is a ``PseudorangeFactor``
 to the anchor's known position with a clock key of its row pinned at zero (a prior of 1e-12 s,
 0.3 mm of range): the same residual, and no key shared across rows (as accurate on the spatial
-hold-out; iSAM2's update takes as long in the localizer: docs/experiments.md). Restarts: a row whose update fails (GTSAM's fixed-lag
-smoother has known marginalization failures) and a track that lost every anchor for longer than
-``go.online_reset`` seconds start a new smoother from the row's own estimate (multilateration
-with >= 3 anchors, else the learner's, else the last position); each restart is counted.
+hold-out; iSAM2's update takes as long in the localizer: docs/experiments.md).
+
+Restarts: a row whose update fails (GTSAM's fixed-lag smoother has known marginalization
+failures) and a track that lost every anchor for longer than ``go.online_reset`` seconds start a
+new smoother from the row's own estimate (multilateration with >= 3 anchors, else the learner's,
+else the last position); each restart is counted.
 """
 
 from __future__ import annotations
@@ -43,7 +45,16 @@ import numpy as np
 
 from uloc.baselines.factors import range_residuals
 from uloc.baselines.geometry import multilaterate
-from uloc.baselines.gtsam_backend import CLOCK_PIN, anchor_key, apart, clock_key, constant_velocity, height, key, robust
+from uloc.baselines.gtsam_backend import (
+    CLOCK_PIN,
+    anchor_key,
+    apart,
+    clock_key,
+    constant_velocity,
+    height,
+    key,
+    robust,
+)
 from uloc.baselines.health import AnchorMonitor
 
 log = logging.getLogger("uloc")
