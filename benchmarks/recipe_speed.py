@@ -70,27 +70,28 @@ def _online(rows: int, ckpt: str | None) -> dict:
         loc, dm, _ = localizer.from_recipe(cfg.recipe, ckpt)
     seq = next(s for s in dm.load_sequences("test") if s.name == "ntu_day_02").slice(0, rows)
     result = {}
-    for suffix in ("_eager", ""):  # eager first, then the same localizer with its learner compiled
-        if suffix == "":
-            result["online_learner_compiled"] = loc.compile_learner()
-            if not result["online_learner_compiled"]:  # no compiler: the eager figures are the localizer's
-                result.update(online_ms_median=result["online_ms_median_eager"],
-                              online_ms_p99=result["online_ms_p99_eager"])
-                break
+
+    def timed(suffix: str) -> list[dict]:
+        """One pass over the rows: its per-row latency (after the first window) under ``suffix``."""
         _, health, latency = localizer.run_file(loc, dm, seq)
         ms = 1000 * latency[loc.layout.seq_len:]
-        result[f"online_ms_median{suffix}"] = round(float(np.median(ms)), 3)
-        result[f"online_ms_p99{suffix}"] = round(float(np.percentile(ms, 99)), 3)
-    asked = sum(h["source"] == "learner" for h in health)
-    # the same compiled localizer with the ranges to anchor keys (go.gtsam_ranges=anchor_keys), side by side
+        result.update({f"online_ms_median{suffix}": round(float(np.median(ms)), 3),
+                       f"online_ms_p99{suffix}": round(float(np.percentile(ms, 99)), 3), "online_rows": len(ms)})
+        return health
+
+    health = timed("_eager")  # eager first, then the same localizer with its learner compiled
+    result["online_learner_compiled"] = loc.compile_learner()
+    if result["online_learner_compiled"]:
+        health = timed("")
+    else:  # no compiler: the eager figures are the localizer's
+        result.update(online_ms_median=result["online_ms_median_eager"], online_ms_p99=result["online_ms_p99_eager"])
+    # the same localizer with the ranges to anchor keys (go.gtsam_ranges=anchor_keys), side by side
     fixed_cfg = loc.go_cfg
     loc.go_cfg = dataclasses.replace(fixed_cfg, gtsam_ranges="anchor_keys").check()
-    _, _, latency = localizer.run_file(loc, dm, seq)
+    timed("_anchor_keys")
     loc.go_cfg = fixed_cfg
-    ms_keys = 1000 * latency[loc.layout.seq_len:]
-    result.update(online_ms_median_anchor_keys=round(float(np.median(ms_keys)), 3),
-                  online_ms_p99_anchor_keys=round(float(np.percentile(ms_keys, 99)), 3))
-    result.update({"online_rows": len(ms), "online_rows_on_learner": asked, "online_learner": loc.go_cfg.online_learner,
+    result.update({"online_rows_on_learner": sum(h["source"] == "learner" for h in health),
+                   "online_learner": loc.go_cfg.online_learner,
                    "online_restarts": int(sum(h["restarted"] for h in health))})
     return result
 

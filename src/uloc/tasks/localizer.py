@@ -56,6 +56,11 @@ class Layout:
     label_source: str  # slamprior (frame L) | gndtruth (frame G)
     data: dict  # the data config (to read a file as training did)
 
+    @property
+    def n_inputs(self) -> int:
+        """The learner's inputs per row: a range per tag and anchor (with fps and rss: three)."""
+        return len(self.tag_index) * self.n_anchors * (1 if self.features == "ranges" else 3)
+
 
 class Localizer:
     """One row at a time: :meth:`step` (t, the row's input features, ranges (tags, A), power
@@ -84,8 +89,7 @@ class Localizer:
         docs/experiments.md), compiling now on a zero window so that no row pays for it (tens of
         seconds on 2 cores). Where compiling fails (no C++ compiler) the learner stays eager, with
         one warning. True if compiled."""
-        n_inputs = len(self.layout.tag_index) * self.layout.n_anchors * (1 if self.layout.features == "ranges" else 3)
-        window = torch.zeros(1, self.layout.seq_len, n_inputs)
+        window = torch.zeros(1, self.layout.seq_len, self.layout.n_inputs)
         eager = self.learner
         try:
             compiled = torch.compile(eager, dynamic=False)
@@ -187,7 +191,7 @@ def from_recipe(recipe, ckpt_path: str, run_dir=None) -> tuple[Localizer, object
         raise ULocError(f"recipe={recipe.name}: the online localizer takes surveyed anchors (anchors=surveyed)")
     layout = Layout(list(dm.tag_index), int(len(g.anchors)), str(dm.features), int(dm.seq_len),
                     str(getattr(dm, "label_source", "gndtruth")), OmegaConf.to_container(cfg.data, resolve=True))
-    want = len(layout.tag_index) * layout.n_anchors * (1 if layout.features == "ranges" else 3)
+    want = layout.n_inputs
     if int(module.hparams.input_dim) != want:
         raise ULocError(f"ckpt_path {ckpt_path}: the learner takes {module.hparams.input_dim} inputs, the recipe's "
                         f"data gives {want} (check data.tags / data.features)")

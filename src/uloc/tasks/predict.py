@@ -162,11 +162,11 @@ def _predict_localizer(cfg: DictConfig) -> tuple[dict[str, float], dict]:
         raise ULocError(f"input {path}: file not found")
     seq = dm.read_file(path)
     localizer.check_file(loc, seq, path)
-    if cfg.get("stream_compile"):
-        loc.compile_learner()
     site = cfg.get("site") or localizer.site_of(path)  # given, or the file's own in the data layout
     if site is not None:
         localizer.check_site(loc, site)
+    if cfg.get("stream_compile"):  # after the checks: a wrong file or site fails before the compile
+        loc.compile_learner()
     with tqdm(total=len(seq), desc=path.name, unit="row", leave=False) as bar:
         pos, health, latency = localizer.run_file(loc, dm, seq, progress=lambda i: bar.update(1))
     n = pos.shape[1]
