@@ -135,3 +135,50 @@ def test_fixed_anchor_ranges_give_the_anchor_key_estimates():
     assert not np.array_equal(fixed, keys)  # two graphs, not one run twice
     assert np.abs(fixed - keys).max() < 0.01
     assert rmse_mid(fixed, pos) < 0.5
+
+
+def _gap_then_two_anchors(lost, speed_prior="few"):
+    """A vehicle at 12 m/s, all six anchors for 5 s, no row for 4 s, then two anchors ahead of
+    it and a learner within 0.3 m: the zero-velocity prior at every row with fewer than three
+    anchors (online_speed_prior=few) holds the track back, so it falls behind."""
+    anchors = np.array([[-50.0, -60, 5], [50, -60, 4], [350, -60, 6], [350, 60, 5], [-50, 60, 3], [150, 70, 4]])
+    t = np.r_[np.arange(100) * 0.05, 5.0 + np.arange(100) * 0.05]
+    pos = np.stack([np.stack([12 * t, np.zeros_like(t), np.full_like(t, 0.5)], 1)] * 2, 1)
+    pos[:, 1, 0] += 0.8
+    ranges = np.linalg.norm(pos[:, :, None] - anchors[None, None], axis=-1)
+    ranges[100:, :, [0, 1, 4, 5]] = 0.0
+    learned = pos + np.random.default_rng(1).normal(0, 0.3, pos.shape)
+    online = OnlineGO(anchors, replace_cfg(sigma_learned=0.5, learned_max_anchors=2, learned_jump=20.0,
+                                           online_lost=lost, online_speed_prior=speed_prior), 2)
+    est = np.stack([online.update(t[i], ranges[i], learned[i]) for i in range(len(t))])
+    return online, np.linalg.norm(est.mean(1) - pos.mean(1), axis=1)
+
+
+def test_a_lost_track_restarts_where_two_anchors_read_too_short():
+    """go.online_lost=20: once the track lies 20 m farther from both heard anchors than their
+    ranges say, it starts again (at the learner, no longer jump-checked against the old track);
+    without the rule it stays behind."""
+    kept, err_kept = _gap_then_two_anchors(None)
+    lost, err_lost = _gap_then_two_anchors(20.0)
+    assert kept.restarts == 0 and err_kept[-20:].min() > 15
+    assert lost.restarts >= 1 and err_lost[-20:].min() < 3
+    np.testing.assert_array_equal(err_lost[:150], err_kept[:150])  # the same track until it is lost
+
+
+def test_one_anchor_reading_too_short_does_not_restart_the_track():
+    """One anchor's range 50 m too short for 5 s (a stuck reading, as the real data has) is no
+    evidence of a lost track: no restart, and the other anchors hold the estimate."""
+    _, anchors, t, pos, ranges = simulate(rows=400, seed=4)
+    bad = ranges.copy()
+    bad[100:200, :, 0] = np.maximum(bad[100:200, :, 0] - 50.0, 1.0)
+    online = OnlineGO(anchors, replace_cfg(online_lost=20.0), 2)
+    est = np.stack([online.update(t[i], bad[i]) for i in range(len(t))])
+    assert online.restarts == 0
+    assert rmse_mid(est, pos) < 0.5
+
+
+def test_the_learner_carries_the_motion_where_its_prior_acts():
+    """go.online_speed_prior=unlearned: no zero-velocity prior at the rows where the learned prior
+    acts, so through the two-anchor stretch the track keeps up with the vehicle (no restart)."""
+    online, err = _gap_then_two_anchors(None, "unlearned")
+    assert online.restarts == 0 and err[100:].max() < 1.5

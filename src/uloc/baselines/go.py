@@ -51,6 +51,13 @@ class GOConfig:
     mode: str = _DEFAULTS["mode"]
     online_lag: float = _DEFAULTS["online_lag"]
     online_reset: float = _DEFAULTS["online_reset"]
+    # online: a new track also where the ranges of two anchors are shorter than the distances
+    # from the track's last position by more than this (m; None: off): the track is lost
+    online_lost: float | None = _DEFAULTS["online_lost"]
+    # online: the zero-velocity prior at the rows where no tag hears three anchors ("few"), or at
+    # those less the rows where the learned prior acts ("unlearned": the learner carries the
+    # motion there, where a moving vehicle's track would otherwise be held back)
+    online_speed_prior: str = _DEFAULTS["online_speed_prior"]
     online_keep: int = _DEFAULTS["online_keep"]
     # online: the learner's estimate at every row, or only at the rows where its prior acts
     online_learner: str = _DEFAULTS["online_learner"]
@@ -205,9 +212,12 @@ class GOConfig:
             bad("mode", "choose batch or online")
         real("online_lag", what="a time in seconds > 0")
         real("online_reset", what="a time in seconds > 0")
+        real("online_lost", optional=True, what="a distance in metres > 0")
         count("online_keep", 3, "a number of rows >= 3")
         if self.online_learner not in ("every", "prior"):
             bad("online_learner", "choose every or prior")
+        if self.online_speed_prior not in ("few", "unlearned"):
+            bad("online_speed_prior", "choose few or unlearned")
         if not isinstance(self.online_bias_correction, bool):
             bad("online_bias_correction", "true or false")
         if self.gtsam_ranges not in ("anchor_keys", "fixed"):
@@ -270,7 +280,7 @@ class GOConfig:
 #: :meth:`GOConfig.plain`: the optional priors off, the learned prior at every step and raw
 PLAIN = {"sigma_height": None, "sigma_speed": None, "outlier_gate": None, "map_start": None, "sigma_learned": None,
          "learned_max_anchors": None, "learned_jump": None, "sigma_road": None, "sigma_stitch": None,
-         "learned_smooth": None, "learned_sigma_ref": None, "priors": {}}
+         "learned_smooth": None, "learned_sigma_ref": None, "online_lost": None, "priors": {}}
 
 
 def gate_learned(learned: np.ndarray, cfg: GOConfig) -> np.ndarray:

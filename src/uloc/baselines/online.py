@@ -14,7 +14,8 @@ factors are those of the batch graph (:mod:`uloc.baselines.gtsam_backend`), buil
   only at rows where no tag hears three anchors: in a causal estimate it would otherwise hold
   every moving row back towards the previous one (on simulated data at 3 m/s, 0.85 m against
   0.26 m without it), while through an outage it still holds the position instead of
-  extrapolating;
+  extrapolating; with ``go.online_speed_prior=unlearned`` not at the rows where the learned
+  prior acts either, where the learner carries the motion;
 - the learned prior where no tag hears more than ``go.learned_max_anchors`` anchors, without
   the learner's jumps from its running median over the last ``go.learned_jump_window`` rows
   (causal: past rows only).
@@ -31,9 +32,11 @@ to the anchor's known position with a clock key of its row pinned at zero (a pri
 hold-out; iSAM2's update takes as long in the localizer: docs/experiments.md).
 
 Restarts: a row whose update fails (GTSAM's fixed-lag smoother has known marginalization
-failures) and a track that lost every anchor for longer than ``go.online_reset`` seconds start a
-new smoother from the row's own estimate (multilateration with >= 3 anchors, else the learner's,
-else the last position); each restart is counted.
+failures), a track that lost every anchor for longer than ``go.online_reset`` seconds, and a lost
+track (``go.online_lost``: two anchors' ranges far shorter than the track allows) start a new
+smoother from the row's own estimate (multilateration with >= 3 anchors, else the learner's,
+no longer checked for jumps against the old track, else the last position); each restart is
+counted.
 """
 
 from __future__ import annotations
@@ -120,11 +123,12 @@ class OnlineGO:
         self._since_heard = 0.0
 
     def _predict(self, t: float) -> np.ndarray | None:
-        """The tags' positions at ``t`` by constant velocity from the last two rows, or None."""
-        if not self._history:
+        """The tags' positions at ``t`` by constant velocity from the current track's last two
+        rows; the last position where that track has one row; None where it has none."""
+        if not self._track:
             return None
-        _, t1, p1 = self._history[-1]
-        if len(self._history) < 2:
+        r1, t1, p1 = self._history[-1]
+        if len(self._history) < 2 or len(self._track) < 2:
             return p1
         _, t0, p0 = self._history[-2]
         if t1 - t0 <= 0:
@@ -172,6 +176,26 @@ class OnlineGO:
             out[np.linalg.norm(learned - reference, axis=-1) > self.cfg.learned_jump] = np.nan
         return out
 
+    def _lost(self, ranges, heard) -> bool:
+        """Whether the track is lost: it has held for 20 rows, and the heard ranges of two anchors
+        that the monitor does not flag are shorter than the distances from the track's last
+        position to these anchors by more than ``go.online_lost`` m. Multipath and NLOS only
+        lengthen a UWB range, so ranges that much too short say that the tag is not where the
+        track is (e.g. after a stretch of one anchor where the track fell behind), however the
+        robust loss would weigh them. Two anchors: the real data has ranges from one anchor that
+        read far too short, one value over seconds. The last position, not the constant-velocity
+        prediction: a new track's first rows can move by metres per row, and their extrapolation
+        would call it lost at once."""
+        if self.cfg.online_lost is None or len(self._track) < 20 or not heard.any():
+            return False
+        k, a = np.nonzero(heard)
+        if self.monitor.suspects:  # a biased anchor's short ranges are its bias
+            ok = ~np.isin(a, list(self.monitor.suspects))
+            k, a = k[ok], a[ok]
+        measured = (ranges[k, a] - self.offset[a]) / self.scale[a]
+        short = np.linalg.norm(self._history[-1][2][k] - self.anchors[a], axis=-1) - measured
+        return len(np.unique(a[short > self.cfg.online_lost])) >= 2
+
     def update(self, t: float, ranges: np.ndarray, learned=None, rel_sigma: np.ndarray | None = None) -> np.ndarray:
         """The row's tag positions (tags, 3). ``learned``: the learner's positions (tags, 3) for
         this row, or a function that gives them (called only where they are used: with
@@ -187,24 +211,28 @@ class OnlineGO:
         most = int(heard.sum(axis=-1).max())
         few = cfg.learned_max_anchors is None or most <= cfg.learned_max_anchors
         predicted = self._predict(t)
+        last_t = self._history[-1][1] if self._history else None
+        silent = self._since_heard + (0.0 if last_t is None else t - last_t)  # s since a range was heard
+        if self._track and ((most > 0 and silent > cfg.online_reset)  # anchors back after a long outage,
+                            or self._lost(ranges, heard)):  # or ranges the track cannot hold:
+            self.restarts += 1                                          # a new track from this row, where
+            self._start()                                               # the learner is not jump-checked
+        self._since_heard = 0.0 if most > 0 else silent
         if cfg.online_learner == "prior" and not few:  # the learner is not asked where its prior does not act
             learned = None
         elif callable(learned):  # asked only here: a learner step costs more than GO's update
             learned = learned()
         raw = None if learned is None else np.asarray(learned, float)
-        learned = self._learned_ok(raw, predicted)
-        last_t = self._history[-1][1] if self._history else None
-        silent = self._since_heard + (0.0 if last_t is None else t - last_t)  # s since a range was heard
-        if most > 0 and self._track and silent > cfg.online_reset:  # anchors back after a long outage:
-            self.restarts += 1                                           # a new track from this row
-            self._start()
-        self._since_heard = 0.0 if most > 0 else silent
+        learned = self._learned_ok(raw, predicted if self._track else None)
         row = self.rows
         self.rows += 1
         graph, values = self._pending if self._pending is not None else (gtsam.NonlinearFactorGraph(), gtsam.Values())
         self._pending = None
         first = not self._track
-        init = self._start_point(ranges, learned, predicted) if first or predicted is None else predicted
+        if first or predicted is None:  # a new track: where this row puts it, else where the last one ended
+            init = self._start_point(ranges, learned, self._history[-1][2] if self._history else None)
+        else:
+            init = predicted
         init = apart(init, cfg.lever)
         keys = [key(row * n + k) for k in range(n)]
         for k in range(n):
@@ -247,7 +275,9 @@ class OnlineGO:
         if prev:
             dt = max(t - times[-1], 1e-3)
             w = np.sqrt(dt / self.dt_typical) if cfg.motion_dt == "time" else 1.0
-            if cfg.sigma_speed is not None and most < 3:  # (see the module doc)
+            learner_holds = (cfg.online_speed_prior == "unlearned" and learned is not None and few
+                             and cfg.sigma_learned is not None and np.isfinite(learned).all())
+            if cfg.sigma_speed is not None and most < 3 and not learner_holds:  # (see the module doc)
                 noise = gtsam.noiseModel.Isotropic.Sigma(3, cfg.sigma_speed * dt / w)
                 for k in range(n):
                     graph.add(gtsam.BetweenFactorPoint3(key(prev[-1] * n + k), keys[k], np.zeros(3), noise))
