@@ -4,6 +4,7 @@ process and from an exported bundle that runs without the training data."""
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pandas as pd
@@ -24,21 +25,32 @@ def _fit(tmp_path):
     return next((tmp_path / "run" / "checkpoints").glob("best-*.ckpt")), tmp_path / "run" / "sim_data" / "sim"
 
 
-def test_bundle_round_trip_without_the_training_data(tmp_path):
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    """One demo learner and its recipe's bundle for this module's tests (fitting and
+    torch.export take most of their time): (folder, the simulated data, the recipe's options);
+    the bundle is ``folder / "bundle"``, for reading only (a test that breaks it copies it)."""
+    where = tmp_path_factory.mktemp("localizer")
+    ckpt, data = _fit(where)
+    recipe = ["recipe=demo_sim", f"recipe_dir={where / 'run'}", GEOMETRY, f"ckpt_path={ckpt}"]
+    res = run_cli_here(["export", *recipe, "out=bundle"], where)
+    assert res.returncode == 0, res.stderr[-3000:]
+    return where, data, recipe
+
+
+@pytest.mark.xdist_group("localizer")
+def test_bundle_round_trip_without_the_training_data(exported, tmp_path):
     """export recipe=demo_sim writes a folder that predict runs on a copied CSV in another folder
     with no data root: the same estimates, row by row, as the localizer built in process."""
-    ckpt, data = _fit(tmp_path)
+    where, data, recipe = exported
     csv = data / "slamprior" / "sim_test_1_packed.csv"
-    recipe = ["recipe=demo_sim", f"recipe_dir={tmp_path / 'run'}", GEOMETRY, f"ckpt_path={ckpt}"]
     here = run_cli_here(["predict", *recipe, f"input={csv}", "out=inproc.csv", "--stream"], tmp_path)
     assert here.returncode == 0, here.stderr[-3000:]
     assert "per-row latency (learner + GO online)" in here.stdout
-    exported = run_cli_here(["export", *recipe, "out=bundle"], tmp_path)
-    assert exported.returncode == 0, exported.stderr[-3000:]
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     (elsewhere / "mine.csv").write_text(csv.read_text())
-    res = run_cli(["predict", f"bundle={tmp_path / 'bundle'}", "input=mine.csv", "out=bundle.csv", "--stream"],
+    res = run_cli(["predict", f"bundle={where / 'bundle'}", "input=mine.csv", "out=bundle.csv", "--stream"],
                   elsewhere, env_extra={"ULOC_DATA_DIR": str(tmp_path / "absent")})
     assert res.returncode == 0, res.stderr[-3000:]
     a, b = pd.read_csv(tmp_path / "inproc.csv"), pd.read_csv(elsewhere / "bundle.csv")
@@ -51,10 +63,10 @@ def test_bundle_round_trip_without_the_training_data(tmp_path):
     assert rmse < 2.0  # the simulator's test drive, within its 0.1 m range noise's reach
 
 
-def test_a_bundle_refuses_another_layout_and_a_broken_folder(tmp_path):
-    ckpt, data = _fit(tmp_path)
-    recipe = ["recipe=demo_sim", f"recipe_dir={tmp_path / 'run'}", GEOMETRY, f"ckpt_path={ckpt}"]
-    assert run_cli_here(["export", *recipe, "out=bundle"], tmp_path).returncode == 0
+@pytest.mark.xdist_group("localizer")
+def test_a_bundle_refuses_another_layout_and_a_broken_folder(exported, tmp_path):
+    where, data, _ = exported
+    shutil.copytree(where / "bundle", tmp_path / "bundle")  # this test breaks its copy
     csv = data / "slamprior" / "sim_test_1_packed.csv"
     site = yaml.safe_load((data / "site.yaml").read_text())
     site["anchors"]["anchor_3"][0] += 2.0  # another survey
