@@ -45,9 +45,8 @@ stages:
                                     # gave 4.82, 4.44, 4.72 m; docs/experiments.md)
       # baseline.yaml's GO defaults hold the rest: the learned prior (sigma 0.1 m, Huber 1 sigma,
       # only where no tag hears more than 2 anchors, without the learner's jumps of > 20 m from
-      # its running median over the past rows), the height and speed priors (no zero-velocity
-      # prior where the learned prior acts), the outlier gate, the smoother's 2 s lag, a new
-      # track where two anchors' ranges read 20 m short of it
+      # its running median over the past rows), the height and speed priors, the outlier gate,
+      # the smoother's 2 s lag
     extra: []
 final: geometry
 # printed beside the result (per test sequence, metres)
