@@ -33,7 +33,8 @@ hold-out; iSAM2's update takes as long in the localizer: docs/experiments.md).
 
 Restarts: a row whose update fails (GTSAM's fixed-lag smoother has known marginalization
 failures), a track that lost every anchor for longer than ``go.online_reset`` seconds, and a lost
-track (``go.online_lost``: two anchors' ranges far shorter than the track allows) start a new
+track (``go.online_lost``, off by default: two anchors' ranges far shorter than the track allows;
+docs/experiments.md has why it is off) start a new
 smoother from the row's own estimate (multilateration with >= 3 anchors, else the learner's,
 no longer checked for jumps against the old track, else the last position); each restart is
 counted.
@@ -127,8 +128,8 @@ class OnlineGO:
         rows; the last position where that track has one row; None where it has none."""
         if not self._track:
             return None
-        r1, t1, p1 = self._history[-1]
-        if len(self._history) < 2 or len(self._track) < 2:
+        _, t1, p1 = self._history[-1]
+        if len(self._track) < 2:
             return p1
         _, t0, p0 = self._history[-2]
         if t1 - t0 <= 0:
@@ -223,7 +224,7 @@ class OnlineGO:
         elif callable(learned):  # asked only here: a learner step costs more than GO's update
             learned = learned()
         raw = None if learned is None else np.asarray(learned, float)
-        learned = self._learned_ok(raw, predicted if self._track else None)
+        learned = self._learned_ok(raw, predicted)  # no check on a new track (predicted is None)
         row = self.rows
         self.rows += 1
         graph, values = self._pending if self._pending is not None else (gtsam.NonlinearFactorGraph(), gtsam.Values())
