@@ -154,11 +154,11 @@ def test_cv_runs_every_fold_of_a_frozen_recipe(tmp_path):
     a result folder per seed that record accepts, one MLflow parent with the folds' runs as
     children; a fold run of another recipe in the folder stops the cv."""
     import mlflow
-    from conftest import run_cli
+    from conftest import run_cli_here
 
     out = tmp_path / "cv"
     args = ["cv", "recipe=demo_sim", "folds=2", "seeds=[0]", "launcher=basic", f"hydra.run.dir={out}", *TINY]
-    done = run_cli(args, tmp_path, timeout=600)
+    done = run_cli_here(args, tmp_path)
     assert done.returncode == 0, done.stderr[-3000:]
     table = pd.read_csv(out / "cv.csv")
     assert sorted(table.sequence) == ["sim_test_0", "sim_test_1", "sim_train_0", "sim_train_1"]
@@ -171,7 +171,7 @@ def test_cv_runs_every_fold_of_a_frozen_recipe(tmp_path):
     seed = json.loads((out / "seed0" / "metrics.json").read_text())
     assert seed["test/rmse"] == pytest.approx(table.rmse.mean())
     assert json.loads((out / "seed0" / "run.json").read_text())["command"].endswith("'seeds=[0]'")
-    done = run_cli(["record", f"run={out / 'seed0'}", f"out={tmp_path / 'res' / 'cv_demo_seed0.json'}"], tmp_path)
+    done = run_cli_here(["record", f"run={out / 'seed0'}", f"out={tmp_path / 'res' / 'cv_demo_seed0.json'}"], tmp_path)
     assert done.returncode == 0, done.stderr[-2000:]
     client = mlflow.MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
     runs = client.search_runs([client.get_experiment_by_name("uloc-demo").experiment_id])

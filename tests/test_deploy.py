@@ -9,7 +9,7 @@ import pandas as pd
 import pytest
 import torch
 import torch.nn.functional as F
-from conftest import TINY_SIM, run_cli
+from conftest import TINY_SIM, run_cli_here
 
 from uloc.evaluation.uncertainty import gaussian_scores, nominal_region, reliability_curve
 from uloc.models.module import UWBLocalizer
@@ -145,7 +145,9 @@ def test_export_equals_the_original(tmp_path, net, head, fmt):
 
 
 def _uloc(cwd, *args):
-    return run_cli(list(args), cwd, timeout=600)
+    """``python -m uloc <args>`` run in this process (``run_cli_here``: the interpreter's ~10 s of
+    imports saved per call; test_fit runs the same tasks as real processes)."""
+    return run_cli_here(list(args), cwd)
 
 
 @pytest.mark.slow

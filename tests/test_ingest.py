@@ -178,22 +178,22 @@ def test_broken_bags(tmp_path):
 
 
 def test_cli_ingest(tmp_path):
-    from conftest import run_cli
+    from conftest import run_cli_here
 
     t0 = 1700000000.0
     write_bag(tmp_path / "a.bag", [(t0 + 0.05 * i, i % 2, [(1, 4, 10.0 + i, -80, -80)]) for i in range(40)])  # read through the folder
     poses = write_poses(tmp_path / "p.csv", np.array([t0 - 1, t0 + 20]), np.zeros((2, 3)),
                         np.array([[0, 0, 0, 1.0]] * 2))
-    res = run_cli(["ingest", f"bag={tmp_path}", f"poses={poses}", f"out={tmp_path / 'o.csv'}",
+    res = run_cli_here(["ingest", f"bag={tmp_path}", f"poses={poses}", f"out={tmp_path / 'o.csv'}",
                    f"hydra.run.dir={tmp_path / 'run'}"], tmp_path)
     assert res.returncode == 0, res.stderr[-2000:]
     assert "rows written: 40" in res.stdout and "4: 20/20" in res.stdout
     assert len(read_mcd_csv(tmp_path / "o.csv")) == 40
-    res = run_cli(["ingest", f"bag={tmp_path / 'nope.bag'}", f"poses={poses}", f"out={tmp_path / 'o2.csv'}",
+    res = run_cli_here(["ingest", f"bag={tmp_path / 'nope.bag'}", f"poses={poses}", f"out={tmp_path / 'o2.csv'}",
                    f"hydra.run.dir={tmp_path / 'run2'}"], tmp_path)
     assert res.returncode != 0 and "Traceback" not in res.stderr
     assert [ln for ln in res.stderr.splitlines() if ln.startswith("uloc: error:")] == [
         f"uloc: error: bag={tmp_path / 'nope.bag'}: file not found"]
-    help_text = run_cli(["ingest", "--help"], tmp_path, timeout=120).stdout
+    help_text = run_cli_here(["ingest", "--help"], tmp_path).stdout
     for option in ("bag=", "poses=", "out=", "tag_topics", "anchor_ids", "anchor_roles", "bin_s", "levers.0"):
         assert option in help_text

@@ -32,10 +32,10 @@ def test_step_lr_schedule():
 
 
 def _sweep(tmp_path, seeds="0,1"):
-    from conftest import TINY_SIM, run_cli
+    from conftest import TINY_SIM, run_cli_here
 
-    res = run_cli(["fit", "-m", "model=gru", *TINY_SIM, f"seed={seeds}", f"hydra.sweep.dir={tmp_path / 'sweep'}"],
-                  tmp_path, timeout=600)
+    res = run_cli_here(["fit", "-m", "model=gru", *TINY_SIM, f"seed={seeds}", f"hydra.sweep.dir={tmp_path / 'sweep'}"],
+                       tmp_path)
     assert res.returncode == 0, res.stderr[-3000:]
     return res
 
@@ -66,12 +66,12 @@ def test_seed_sweep_aggregates_into_parent_run(tmp_path):
     assert {"plots/error_cdf.png", "plots/curves.png", "plots/trajectory_sim_test_0.png"} <= plots
 
     # report and aggregate read the same store; a missing seed is named
-    from conftest import run_cli
+    from conftest import run_cli_here
 
-    rep = run_cli(["report", "data_name=sim", f"hydra.run.dir={tmp_path / 'rep'}"], tmp_path)
+    rep = run_cli_here(["report", "data_name=sim", f"hydra.run.dir={tmp_path / 'rep'}"], tmp_path)
     assert rep.returncode == 0, rep.stderr[-2000:]
     assert "gru (slamprior, both) [seeds 0,1]" in (tmp_path / "rep" / "report.md").read_text()
-    agg = run_cli(["aggregate", "data_name=sim", "seeds=[0,1,2]", f"hydra.run.dir={tmp_path / 'agg'}"], tmp_path)
+    agg = run_cli_here(["aggregate", "data_name=sim", "seeds=[0,1,2]", f"hydra.run.dir={tmp_path / 'agg'}"], tmp_path)
     assert agg.returncode == 0 and "MISSING seeds 2" in agg.stdout
 
     # the notebook runs headless on this store
