@@ -13,7 +13,7 @@ import mlflow
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import compose_cfg, run_cli
+from conftest import compose_cfg, run_cli_here
 
 from uloc.baselines.calibration import calibrate_anchors
 from uloc.baselines.factors import Factor
@@ -690,7 +690,7 @@ def test_sequences_solved_in_this_process_use_one_blas_thread(monkeypatch):
 
 
 def _uloc_ok(cwd, *args):
-    res = run_cli(list(args), cwd, timeout=600)
+    res = run_cli_here([str(a) for a in args], cwd)  # in process: no ~10 s of imports per call
     assert res.returncode == 0, res.stderr[-3000:]
     return res
 

@@ -18,7 +18,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
-from conftest import compose_cfg, run_cli
+from conftest import compose_cfg, run_cli_here
 from scipy.spatial import cKDTree
 
 from uloc.data.sim import SimConfig, sim_path
@@ -115,7 +115,7 @@ def _data_of(out: Path) -> list[str]:
 
 
 def _uloc_ok(cwd, *args):
-    res = run_cli([str(a) for a in args], cwd, timeout=600)
+    res = run_cli_here([str(a) for a in args], cwd)  # in process: no ~10 s of imports per call
     assert res.returncode == 0, res.stderr[-3000:]
     return res
 
