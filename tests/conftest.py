@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 from hydra import compose, initialize_config_module
 from hydra.core.global_hydra import GlobalHydra
+from hydra.core.hydra_config import HydraConfig
 
 from uloc.data.sim import write_sim_dataset
 
@@ -140,6 +141,7 @@ def run_cli_here(args, cwd, env_extra=None, unset=("ULOC_DEBUG",)):
         sys.argv = saved_argv
         os.chdir(saved_cwd)
         GlobalHydra.instance().clear()
+        HydraConfig.instance().cfg = None  # a task called from Python later has no command line
     return subprocess.CompletedProcess(list(args), code, out.getvalue(), err.getvalue())
 
 
