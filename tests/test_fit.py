@@ -9,7 +9,7 @@ from pathlib import Path
 import mlflow
 import pytest
 import torch
-from conftest import TINY_SIM, compose_cfg, run_cli
+from conftest import TINY_SIM, compose_cfg, run_cli, run_cli_here
 
 from uloc.cli import group_options
 from uloc.tasks import fit
@@ -106,22 +106,22 @@ def test_cli_missing_data_root(tmp_path):
 
 
 def test_cli_unknown_model(tmp_path):
-    res = run_cli(["fit", "model=transformerx"], tmp_path)
+    res = run_cli_here(["fit", "model=transformerx"], tmp_path)
     line = _error_line(res)
     assert "model=transformerx" in line and "bilstm" in line
 
 
 def test_cli_bad_override_one_line(tmp_path):
-    res = run_cli(["fit", "data=sim", "trainer.max_epochs=lots"], tmp_path)
+    res = run_cli_here(["fit", "data=sim", "trainer.max_epochs=lots"], tmp_path)
     line = _error_line(res)
     assert "max_epochs" in line or "lots" in line
     assert not (tmp_path / "mlflow.db").exists()  # refused before the (default) store is created
-    res = run_cli(["fit", "data.nonsense=1"], tmp_path)
+    res = run_cli_here(["fit", "data.nonsense=1"], tmp_path)
     assert "nonsense" in _error_line(res)
 
 
 def test_cli_help_lists_verbs_and_groups(tmp_path):
-    res = run_cli(["--help"], tmp_path)
+    res = run_cli_here(["--help"], tmp_path)
     assert res.returncode == 0
     for word in ("fit", "test", "bilstm", "mcd", "ronet", "sim", "experiment"):
         assert word in res.stdout
@@ -129,7 +129,7 @@ def test_cli_help_lists_verbs_and_groups(tmp_path):
 
 def test_configs_work_from_any_directory(tmp_path):
     # packaged configs: the CLI runs where no config files are
-    res = run_cli(["fit", "--cfg", "job"], tmp_path)
+    res = run_cli_here(["fit", "--cfg", "job"], tmp_path)
     assert res.returncode == 0 and "_target_: uloc.data.mcd.MCDDataModule" in res.stdout
     assert not Path(tmp_path, "configs").exists()
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import mlflow
 import pandas as pd
 import pytest
-from conftest import compose_cfg, run_cli
+from conftest import compose_cfg, run_cli_here
 from hydra import compose, initialize_config_module
 
 from uloc.errors import ULocError
@@ -99,5 +99,5 @@ def test_bad_recipes_fail_in_one_line(tmp_path):
 
 
 def test_run_cli_names_an_unknown_recipe(tmp_path):
-    res = run_cli(["run", "recipe=nope"], tmp_path)
+    res = run_cli_here(["run", "recipe=nope"], tmp_path)
     assert res.returncode == 2 and "recipe=nope: unknown recipe option (choose from:" in res.stderr
