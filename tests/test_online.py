@@ -170,7 +170,9 @@ def test_one_anchor_reading_too_short_does_not_restart_the_track():
     evidence of a lost track: no restart, and the other anchors hold the estimate."""
     _, anchors, t, pos, ranges = simulate(rows=400, seed=4)
     bad = ranges.copy()
-    bad[100:200, :, 0] = np.maximum(bad[100:200, :, 0] - 50.0, 1.0)
+    stretch = bad[100:200, :, 0]
+    assert (stretch > 0).mean() > 0.5  # anchor 0 is heard there
+    bad[100:200, :, 0] = np.where(stretch > 0, np.maximum(stretch - 50.0, 1.0), 0.0)
     online = OnlineGO(anchors, replace_cfg(online_lost=20.0), 2)
     est = np.stack([online.update(t[i], bad[i]) for i in range(len(t))])
     assert online.restarts == 0
