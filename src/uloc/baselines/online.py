@@ -224,7 +224,8 @@ class OnlineGO:
         elif callable(learned):  # asked only here: a learner step costs more than GO's update
             learned = learned()
         raw = None if learned is None else np.asarray(learned, float)
-        learned = self._learned_ok(raw, predicted)  # no check on a new track (predicted is None)
+        learned = self._learned_ok(raw, predicted)  # unchecked on a new track (_start cleared the offsets)
+        prior_acts = learned is not None and cfg.sigma_learned is not None and few  # the learned prior's rows
         row = self.rows
         self.rows += 1
         graph, values = self._pending if self._pending is not None else (gtsam.NonlinearFactorGraph(), gtsam.Values())
@@ -276,8 +277,7 @@ class OnlineGO:
         if prev:
             dt = max(t - times[-1], 1e-3)
             w = np.sqrt(dt / self.dt_typical) if cfg.motion_dt == "time" else 1.0
-            learner_holds = (cfg.online_speed_prior == "unlearned" and learned is not None and few
-                             and cfg.sigma_learned is not None and np.isfinite(learned).all())
+            learner_holds = cfg.online_speed_prior == "unlearned" and prior_acts and np.isfinite(learned).all()
             if cfg.sigma_speed is not None and most < 3 and not learner_holds:  # (see the module doc)
                 noise = gtsam.noiseModel.Isotropic.Sigma(3, cfg.sigma_speed * dt / w)
                 for k in range(n):
@@ -292,7 +292,7 @@ class OnlineGO:
             z = self.ground(np.asarray(init, float)[:, :2])
             for k in np.flatnonzero(np.isfinite(z)):
                 graph.add(height(keys[k], z[k], cfg.sigma_height, _zeros([keys[k]])))
-        if learned is not None and cfg.sigma_learned is not None and few:
+        if prior_acts:
             huber = gtsam.noiseModel.mEstimator.Huber.Create(cfg.learned_f_scale)
             noise = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Isotropic.Sigma(3, cfg.sigma_learned))
             for k in range(n):
