@@ -145,6 +145,12 @@ def run_cli_here(args, cwd, env_extra=None, unset=("ULOC_DEBUG",)):
     return subprocess.CompletedProcess(list(args), code, out.getvalue(), err.getvalue())
 
 
+def cli_ok(cwd, *args):
+    """``run_cli_here`` of ``args`` (each made a string) that must succeed; its result."""
+    res = run_cli_here([str(a) for a in args], cwd)
+    assert res.returncode == 0, res.stderr[-3000:]
+    return res
+
 def compose_cfg(tmp_path: Path, overrides: list[str], config_name: str = "fit"):
     """The real packaged config, composed as the CLI would, with outputs under tmp_path."""
     with initialize_config_module(config_module="uloc.configs", version_base="1.3"):

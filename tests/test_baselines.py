@@ -13,7 +13,7 @@ import mlflow
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import compose_cfg, run_cli_here
+from conftest import cli_ok, compose_cfg
 
 from uloc.baselines.calibration import calibrate_anchors
 from uloc.baselines.factors import Factor
@@ -689,19 +689,13 @@ def test_sequences_solved_in_this_process_use_one_blas_thread(monkeypatch):
         assert seen[0] != before
 
 
-def _uloc_ok(cwd, *args):
-    res = run_cli_here([str(a) for a in args], cwd)  # in process: no ~10 s of imports per call
-    assert res.returncode == 0, res.stderr[-3000:]
-    return res
-
-
 @pytest.fixture(scope="module")
 def gru_fit(tmp_path_factory):
     """A tiny GRU fit on simulated data (its run folder, with predictions.csv and sim_data/)."""
     from conftest import TINY_SIM
 
     root = tmp_path_factory.mktemp("gru_fit")
-    _uloc_ok(root, "fit", "model=gru", *TINY_SIM, "hydra.run.dir=fit")
+    cli_ok(root, "fit", "model=gru", *TINY_SIM, "hydra.run.dir=fit")
     return root / "fit"
 
 
@@ -713,7 +707,7 @@ def test_fuse_takes_geometry_off_the_training_map(tmp_path, gru_fit):
     from conftest import TINY_SIM
 
     data = [a for a in TINY_SIM if a.startswith("data")] + [f"data.root={gru_fit / 'sim_data'}"]
-    _uloc_ok(tmp_path, "baseline", "method=multilateration", *data, "hydra.run.dir=geo")
+    cli_ok(tmp_path, "baseline", "method=multilateration", *data, "hydra.run.dir=geo")
     learned = json.loads((gru_fit / "metrics.json").read_text())
     geo = json.loads((tmp_path / "geo" / "metrics.json").read_text())
     out = {}

@@ -18,7 +18,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
-from conftest import compose_cfg, run_cli_here
+from conftest import cli_ok, compose_cfg
 from scipy.spatial import cKDTree
 
 from uloc.data.sim import SimConfig, sim_path
@@ -114,12 +114,6 @@ def _data_of(out: Path) -> list[str]:
     return [*LEARN_DATA, f"data.root={out / 'sim_data'}"]
 
 
-def _uloc_ok(cwd, *args):
-    res = run_cli_here([str(a) for a in args], cwd)  # in process: no ~10 s of imports per call
-    assert res.returncode == 0, res.stderr[-3000:]
-    return res
-
-
 @pytest.mark.xdist_group(GROUP)
 def test_gru_learns_to_half_the_training_means_rmse_in_metres(gru_run):
     check_learned_in_metres(*gru_run)
@@ -213,7 +207,7 @@ def test_export_cli_file_reproduces_the_checkpoints_predictions(tmp_path, gru_ru
 
     _, objects, out = gru_run
     best = objects["best_checkpoint"]
-    res = _uloc_ok(tmp_path, "export", f"ckpt_path={best}", "hydra.run.dir=export")
+    res = cli_ok(tmp_path, "export", f"ckpt_path={best}", "hydra.run.dir=export")
     path = tmp_path / "export" / "model.pt2"
     assert path.is_file() and str(path) in res.stdout and "max difference to the checkpoint" in res.stdout
     exported = load_exported(path)
@@ -240,7 +234,7 @@ def test_smooth_cli_from_the_checkpoint_alone(tmp_path, gru_run):
     the run is scored from its own predictions.csv and logged as gru+cv."""
     metrics, objects, out = gru_run
     best = objects["best_checkpoint"]
-    res = _uloc_ok(tmp_path, "smooth", f"ckpt_path={best}", "hydra.run.dir=smooth")
+    res = cli_ok(tmp_path, "smooth", f"ckpt_path={best}", "hydra.run.dir=smooth")
     assert "validation RMSE" in res.stdout
     got = json.loads((tmp_path / "smooth" / "metrics.json").read_text())
     assert got["smooth/test_unfiltered"] == pytest.approx(metrics["test/rmse"], rel=1e-5)
@@ -285,7 +279,7 @@ def test_fuse_cli_takes_the_geometry_exactly_off_the_training_map(tmp_path, gru_
     off_map = dist > radius
     assert np.abs(dist - radius).min() > 1e-5
     assert 0.2 < off_map.mean() < 0.8
-    _uloc_ok(tmp_path, "fuse", f"learned={out / 'predictions.csv'}", f"geometry={tmp_path / 'geometry.csv'}",
+    cli_ok(tmp_path, "fuse", f"learned={out / 'predictions.csv'}", f"geometry={tmp_path / 'geometry.csv'}",
              *_data_of(out), f"radius={radius!r}", "heard_anchors=0", "learned_name=gru", "geometry_name=offset",
              "hydra.run.dir=fuse")
     got = json.loads((tmp_path / "fuse" / "metrics.json").read_text())
@@ -308,7 +302,7 @@ def test_fuse_cli_takes_the_geometry_exactly_off_the_training_map(tmp_path, gru_
 @pytest.mark.xdist_group(GROUP)
 def test_breakdown_cli_splits_the_fits_error_by_segment(tmp_path, gru_run):
     metrics, _, out = gru_run
-    res = _uloc_ok(tmp_path, "breakdown", f"predictions={out / 'predictions.csv'}", "seconds=2",
+    res = cli_ok(tmp_path, "breakdown", f"predictions={out / 'predictions.csv'}", "seconds=2",
                    "hydra.run.dir=breakdown")
     table = pd.read_csv(tmp_path / "breakdown" / "breakdown.csv")
     frame = pd.read_csv(out / "predictions.csv")
@@ -332,7 +326,7 @@ def test_check_data_cli_reports_the_simulations_quality(tmp_path, gru_run):
     """check-data on the simulated data: against its surveyed anchors and truth the ranges
     agree to the noise (median |residual| ~ 0.1 m), no anchor ID swap, every section written."""
     _, _, out = gru_run
-    res = _uloc_ok(tmp_path, "check-data", *_data_of(out), "hydra.run.dir=check")
+    res = cli_ok(tmp_path, "check-data", *_data_of(out), "hydra.run.dir=check")
     report = (tmp_path / "check" / "report.md").read_text()
     for section in ("# Data quality report: sim", "## 1. Range consistency", "## 2. Label frames",
                     "## 3. Coverage", "## 4. Visibility", "## Figures"):
