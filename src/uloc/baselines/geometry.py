@@ -19,29 +19,36 @@ def huber_weights(r: np.ndarray, delta: float) -> np.ndarray:
 
 
 def _gauss_newton(p, heard, dist, anchors, delta, iters, full):
-    """Vectorized IRLS Gauss-Newton from starts p (T, 3); returns (p, robust cost (T,))."""
-    w0 = heard.astype(float)
-    n = heard.sum(1)
+    """Vectorized IRLS Gauss-Newton from starts p (T, 3); returns (p, robust cost (T,)).
+
+    Each step iterates until its own update is below 1 µm (or ``iters``): the steps that have
+    converged leave the batch, so a few slow steps do not keep the whole sequence iterating."""
+    p = np.array(p, float)
+    act = np.flatnonzero(heard.sum(1) >= 3)  # the steps still iterating (fewer than 3 anchors: held)
     for _ in range(iters):
-        diff = p[:, None, :] - anchors[None]  # (T, A, 3)
-        norm = np.linalg.norm(diff, axis=-1) + 1e-9
-        r = np.where(heard, norm - dist, 0.0)
-        w = w0 * huber_weights(r, delta)
+        if not len(act):
+            break
+        h, q = heard[act], p[act]
+        diff = q[:, None, :] - anchors[None]  # (T, A, 3)
+        norm = np.sqrt(np.einsum("tai,tai->ta", diff, diff)) + 1e-9
+        r = np.where(h, norm - dist[act], 0.0)
+        w = h * huber_weights(r, delta)
         J = diff / norm[..., None]  # (T, A, 3)
         JtW = J * w[..., None]
-        H = np.einsum("tai,taj->tij", JtW, J)
+        # the normal equations per step as batched (3, A) @ (A, 3) products: ~7x faster than the
+        # equivalent einsum, which does not dispatch this contraction to BLAS
+        H = np.matmul(JtW.transpose(0, 2, 1), J)
         g = np.einsum("tai,ta->ti", JtW, r)
         # 3-anchor steps: x, y only (z row/col replaced by identity)
-        H[~full, 2, :] = 0.0
-        H[~full, :, 2] = 0.0
-        H[~full, 2, 2] = 1.0
-        g[~full, 2] = 0.0
+        flat = ~full[act]
+        H[flat, 2, :] = 0.0
+        H[flat, :, 2] = 0.0
+        H[flat, 2, 2] = 1.0
+        g[flat, 2] = 0.0
         H += 1e-6 * np.eye(3)
         step = np.linalg.solve(H, g[..., None])[..., 0]
-        step[n < 3] = 0.0
-        p = p - step
-        if np.abs(step).max(initial=0.0) < 1e-4:
-            break
+        p[act] = q - step
+        act = act[np.abs(step).max(axis=1) >= 1e-6]
     r = np.where(heard, np.linalg.norm(p[:, None, :] - anchors[None], axis=-1) - dist, 0.0)
     a = np.abs(r)
     cost = np.where(heard, np.where(a <= delta, 0.5 * r**2, delta * (a - 0.5 * delta)), 0.0).sum(1)
