@@ -27,9 +27,12 @@ def test_the_two_back_ends_give_the_same_estimates_within_a_centimetre():
     ground = GroundMap(pos.reshape(-1, 3))
     kw = dict(sigma_speed=0.5, outlier_gate=10.0, motion_dt="time", sigma_height=0.5, sigma_learned=0.2,
               learned_max_anchors=2, window=120, overlap=30, sigma_stitch=0.1, irls_iters=6, max_nfev=60)
-    out = {b: graph_optimize(t, few, anchors, init, cfg=GOConfig.plain(backend=b, **kw), ground=ground, learned=learned)
-           for b in ("scipy", "gtsam")}
+    forms = {"scipy": dict(backend="scipy"), "gtsam": dict(backend="gtsam"),  # the ranges to fixed anchors
+             "gtsam anchor keys": dict(backend="gtsam", gtsam_ranges="anchor_keys")}
+    out = {name: graph_optimize(t, few, anchors, init, cfg=GOConfig.plain(**form, **kw), ground=ground, learned=learned)
+           for name, form in forms.items()}
     assert np.abs(out["scipy"] - out["gtsam"]).max() < 0.01
+    assert np.abs(out["scipy"] - out["gtsam anchor keys"]).max() < 0.01
     assert rmse_mid(out["gtsam"], pos) < 0.6
 
 

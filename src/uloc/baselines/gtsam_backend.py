@@ -224,7 +224,10 @@ class _Graph:
         return values
 
     def positions(self, values: gtsam.Values) -> np.ndarray:
-        return np.stack([values.atPoint3(key(i)) for i in range(self.T * self.n)]).reshape(self.T, self.n, 3)
+        """The tag positions (T, tags, 3) of ``values``: its Point3s in key order, the anchor keys
+        ('a') before the positions ('x')."""
+        points = gtsam.utilities.extractPoint3(values)
+        return points[len(points) - self.T * self.n:].reshape(self.T, self.n, 3)
 
 
 def solve_window(window, x0: np.ndarray, cfg, priors=()) -> np.ndarray:
@@ -243,12 +246,15 @@ def solve_window(window, x0: np.ndarray, cfg, priors=()) -> np.ndarray:
     rounds = cfg.irls_iters if (cfg.sigma_height is not None or cfg.sigma_road is not None) else 1
     gate_rounds = 0 if cfg.outlier_gate is None else cfg.gate_iters
     P = np.asarray(x0, float).reshape(window.T, window.n_tags, 3)
+    values = graph.values(P)
     for i in range(rounds + gate_rounds):
-        values = graph.values(P)
+        if i and not np.array_equal(apart(P, cfg.lever), P):  # a round's solution starts the next
+            values = graph.values(P)
         round_graph = graph.round_graph(P, gate=i >= rounds)
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(cfg.max_nfev)
         params.setRelativeErrorTol(cfg.gtsam_tol)
         params.setAbsoluteErrorTol(1e-10)
-        P = graph.positions(gtsam.LevenbergMarquardtOptimizer(round_graph, values, params).optimize())
+        values = gtsam.LevenbergMarquardtOptimizer(round_graph, values, params).optimize()
+        P = graph.positions(values)
     return P
