@@ -60,8 +60,9 @@ def _online(rows: int, ckpt: str | None) -> dict:
     import torch
     from hydra import compose, initialize_config_module
 
-    from uloc.tasks import localizer
+    from uloc.tasks import localizer, resources
 
+    resources.set_threads()  # ULOC_NUM_THREADS=1: one thread for torch and BLAS, as predict --stream sets them
     torch.set_num_threads(1)
     with initialize_config_module(config_module="uloc.configs", version_base="1.3"):
         cfg = compose("predict", overrides=["recipe=mcd_best_online", "input=-"])

@@ -9,7 +9,7 @@ import pickle
 import mlflow
 import pytest
 import torch
-from conftest import TINY_SIM, compose_cfg, run_cli
+from conftest import TINY_SIM, compose_cfg, run_cli, run_cli_here
 
 from uloc.checkpoint import load_checkpoint
 from uloc.errors import ULocError
@@ -73,20 +73,26 @@ def _cli(args, cwd):
     return run_cli(["fit", *args], cwd, timeout=600)
 
 
+def _cli_here(args, cwd):
+    """``fit`` through the CLI in this process (one torch thread, as the processes ``_cli``
+    starts have): the interpreter's start-up saved where no process needs killing."""
+    return run_cli_here(["fit", *args], cwd)
+
+
 RESUME = ["model=gru", *[o for o in TINY_SIM if not o.startswith("trainer.max_epochs")],
           "trainer.max_epochs=4", "trainer.deterministic=true", "seed=3"]
 
 
 @pytest.mark.slow
 def test_resume_after_sigkill_gives_the_same_metrics(tmp_path):
-    ref = _cli([*RESUME, f"hydra.run.dir={tmp_path / 'ref'}"], tmp_path)
+    ref = _cli_here([*RESUME, f"hydra.run.dir={tmp_path / 'ref'}"], tmp_path)
     assert ref.returncode == 0, ref.stderr[-2000:]
     run = tmp_path / "run"
     killed = _cli([*RESUME, f"hydra.run.dir={run}", "+callbacks.fault._target_=uloc.callbacks.FaultInjection",
                    "+callbacks.fault.epoch=2", "+callbacks.fault.batch=1"], tmp_path)
     assert killed.returncode == -9  # SIGKILL, in the middle of epoch 2
     assert (run / "checkpoints" / "last.ckpt").is_file() and not (run / "metrics.json").exists()
-    resumed = _cli([*RESUME, f"hydra.run.dir={run}", f"ckpt_path={run / 'checkpoints' / 'last.ckpt'}"], tmp_path)
+    resumed = _cli_here([*RESUME, f"hydra.run.dir={run}", f"ckpt_path={run / 'checkpoints' / 'last.ckpt'}"], tmp_path)
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert "resuming from" in resumed.stdout
     a = json.loads((tmp_path / "ref" / "metrics.json").read_text())

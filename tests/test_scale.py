@@ -8,7 +8,7 @@ import os
 import mlflow
 import pandas as pd
 import pytest
-from conftest import TINY_SIM, compose_cfg, run_cli
+from conftest import TINY_SIM, compose_cfg, run_cli, run_cli_here
 
 from uloc.data.base import EpochShuffleSampler, ShardSampler
 from uloc.errors import ULocError
@@ -138,8 +138,9 @@ def test_ddp_two_processes_log_once_and_score_the_same_windows(tmp_path):
     assert len(_run_metrics(client, run_id, "train/loss")) == 2  # once per epoch, not per rank
     assert len(_run_metrics(client, run_id, "test/rmse")) == 1
 
-    one = _uloc(tmp_path, "test", "ckpt_path=ddp/checkpoints/last.ckpt", "trainer.accelerator=cpu",
-                "trainer.enable_progress_bar=false", "logger=none", "hydra.run.dir=single")
+    # the one-process test runs in this process (run_cli_here: no interpreter start-up)
+    one = run_cli_here(["test", "ckpt_path=ddp/checkpoints/last.ckpt", "trainer.accelerator=cpu",
+                        "trainer.enable_progress_bar=false", "logger=none", "hydra.run.dir=single"], tmp_path)
     assert one.returncode == 0, one.stderr[-3000:]
     ddp = pd.read_csv(tmp_path / "ddp" / "predictions.csv")
     single = pd.read_csv(tmp_path / "single" / "predictions.csv")
