@@ -90,24 +90,35 @@ def test_a_biased_anchor_is_flagged_within_30_s_with_its_bias(drive, meters):
     assert np.isfinite(est).all()
 
 
-def test_a_dead_anchor_is_flagged(drive):
+def test_a_dead_anchor_is_flagged(drive, clean):
     a = busiest(drive[3])
     est, flags, _ = monitor_run(drive, faulty(drive, {"kind": "dead", "anchor": a, "start": 20.0}))
     when = first_flagged(flags, drive[1], a, "dead")
     assert when is not None and 20.0 < when <= 20.0 + 30.0, when
     assert first_flagged(flags, drive[1], a, "dead") is not None and not any(f.get(a) for f in flags[:390])
     assert np.isfinite(est).all()
+    assert rmse_mid(est, drive[2]) <= 2 * rmse_mid(clean[0], drive[2])  # issue 49's bound for a dead anchor
+
+
+@pytest.mark.parametrize("rank", [0, 1, 2])
+def test_a_dead_anchor_costs_at_most_twice_the_clean_rmse(drive, clean, rank):
+    """Issue 49's bound on this drive: each of the three most-heard anchors dead for the whole
+    drive, online GO within 2x its clean RMSE (1.05-1.19x here; the learner is not involved)."""
+    a = int(np.argsort(-(drive[3] > 0).sum(axis=(0, 1)), kind="stable")[rank])
+    est, _, _ = monitor_run(drive, faulty(drive, {"kind": "dead", "anchor": a}))
+    assert np.isfinite(est).all()
+    assert rmse_mid(est, drive[2]) <= 2 * rmse_mid(clean[0], drive[2]), a
 
 
 @pytest.mark.parametrize("fault", [{"kind": "dropout", "rate": 0.3}, {"kind": "nlos", "rate": 6.0, "meters": 5.0},
                                    {"kind": "scale", "anchor": 2, "factor": 1.01}, {"kind": "swap", "anchors": [2, 3]}])
 def test_every_fault_class_leaves_a_finite_estimate(drive, clean, fault):
-    """The online estimate under the other fault classes: finite at every row, and within 2x
-    the clean run (+0.5 m) for 30 % dropout."""
+    """The online estimate under the other fault classes: finite at every row, and for 30 %
+    dropout within issue 49's 1.5x the clean run (1.27x here)."""
     est, _, _ = monitor_run(drive, faulty(drive, fault))
     assert np.isfinite(est).all()
     if fault["kind"] == "dropout":
-        assert rmse_mid(est, drive[2]) <= 2 * rmse_mid(clean[0], drive[2]) + 0.5
+        assert rmse_mid(est, drive[2]) <= 1.5 * rmse_mid(clean[0], drive[2])
 
 
 def test_bias_correction_brings_a_biased_anchor_back(drive, clean):
