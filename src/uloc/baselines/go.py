@@ -64,6 +64,9 @@ class GOConfig:
     # online: the ranges of an anchor that the anchor monitor (uloc.baselines.health) flags as
     # biased are corrected by its bias estimate before they enter the graph
     online_bias_correction: bool = _DEFAULTS["online_bias_correction"]
+    # online, go.gtsam_ranges=fixed: a range bias per anchor estimated by the smoother (m: the
+    # zero-mean prior's sigma; None: off): each range of anchor a reads its distance plus b_a
+    online_anchor_bias: float | None = _DEFAULTS["online_anchor_bias"]
     # GTSAM (batch and online): a range as "anchor_keys" (RangeFactor3 to the anchor's key, held
     # fixed) or "fixed" (PseudorangeFactor to the anchor's known position with a per-step clock
     # key pinned at 0: no key shared by every step, so the online smoother's tree stays a chain)
@@ -220,6 +223,9 @@ class GOConfig:
             bad("online_speed_prior", "choose few or unlearned")
         if not isinstance(self.online_bias_correction, bool):
             bad("online_bias_correction", "true or false")
+        real("online_anchor_bias", optional=True, what="a bias sigma in metres > 0")
+        if self.online_anchor_bias is not None and self.gtsam_ranges != "fixed":
+            bad("online_anchor_bias", "needs go.gtsam_ranges=fixed (the bias is the anchor's clock key)")
         if self.gtsam_ranges not in ("anchor_keys", "fixed"):
             bad("gtsam_ranges", "choose anchor_keys or fixed")
         count("online_relinearize_skip", 1, "a number of updates >= 1")

@@ -58,6 +58,16 @@ def clock_key(i: int) -> int:
     return gtsam.symbol("c", i)
 
 
+def bias_key(a: int) -> int:
+    """Anchor ``a``'s range bias as a clock key (s; online GO with ``go.online_anchor_bias``)."""
+    return gtsam.symbol("b", a)
+
+
+#: a PseudorangeFactor's residual is range + c * clock - measured: its clock (s) times this is a
+#: range bias in metres
+SPEED_OF_LIGHT = 299_792_458.0
+
+
 # a clock key pinned at zero: 1e-12 s is 0.3 mm of range (a PseudorangeFactor's clock is in s)
 CLOCK_PIN = None if gtsam is None else gtsam.noiseModel.Isotropic.Sigma(1, 1e-12)
 

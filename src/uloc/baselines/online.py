@@ -51,8 +51,10 @@ from uloc.baselines.factors import range_residuals
 from uloc.baselines.geometry import multilaterate
 from uloc.baselines.gtsam_backend import (
     CLOCK_PIN,
+    SPEED_OF_LIGHT,
     anchor_key,
     apart,
+    bias_key,
     clock_key,
     constant_velocity,
     height,
@@ -104,6 +106,7 @@ class OnlineGO:
         self._history: deque = deque(maxlen=max(int(cfg.online_keep), 3))  # (row, t, positions)
         # which anchors look dead or biased, over the whole drive (a new track keeps it)
         self.monitor = AnchorMonitor(self.anchors, place)
+        self._bias = np.zeros(A)  # the anchors' range biases (m) at the end of the last track (online_anchor_bias)
         self._start()
 
     # -- the smoother ---------------------------------------------------------------------
@@ -111,12 +114,19 @@ class OnlineGO:
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(0.01)
         params.relinearizeSkip = int(self.cfg.online_relinearize_skip)
+        if getattr(self, "smoother", None) is not None and self.cfg.online_anchor_bias is not None:
+            self._bias = self.anchor_bias()  # a new track starts from the biases the last one reached
         self.smoother = gtsam.IncrementalFixedLagSmoother(float(self.cfg.online_lag), params)
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         if self.cfg.gtsam_ranges == "anchor_keys":
             for a, p in enumerate(self.anchors):
                 graph.add(gtsam.NonlinearEqualityPoint3(anchor_key(a), p))
                 values.insert(anchor_key(a), p)
+        if self.cfg.online_anchor_bias is not None:  # each anchor's bias: a clock key (s) under a zero-mean prior
+            prior = gtsam.noiseModel.Isotropic.Sigma(1, self.cfg.online_anchor_bias / SPEED_OF_LIGHT)
+            for a in range(len(self.anchors)):
+                graph.add(gtsam.PriorFactorDouble(bias_key(a), 0.0, prior))
+                values.insert(bias_key(a), float(self._bias[a] / SPEED_OF_LIGHT))
         self._pending = (graph, values)
         self._n_offsets = 0  # the learner's offsets from the track that ended
         self._track: list[int] = []  # the rows (key bases) in the current smoother, oldest first
@@ -256,7 +266,8 @@ class OnlineGO:
                 self.place_found += int(got.sum())
         sigma = cfg.sigma_range * rel
         fixed = cfg.gtsam_ranges == "fixed"
-        if fixed:  # the row's clock key, pinned: the pseudorange is then the range
+        biased = cfg.online_anchor_bias is not None  # a range's clock key is then its anchor's bias
+        if fixed and not biased:  # the row's clock key, pinned: the pseudorange is then the range
             clock = clock_key(row)
             values.insert(clock, 0.0)
             graph.add(gtsam.PriorFactorDouble(clock, 0.0, CLOCK_PIN))
@@ -267,7 +278,8 @@ class OnlineGO:
                            cfg.f_scale)
             measured = float((ranges[k, a] - self.offset[a]) / self.scale[a])
             if fixed:
-                graph.add(gtsam.PseudorangeFactor(keys[k], clock, measured, self.anchors[a], 0.0, noise))
+                graph.add(gtsam.PseudorangeFactor(keys[k], bias_key(int(a)) if biased else clock, measured,
+                                                  self.anchors[a], 0.0, noise))
             else:
                 graph.add(gtsam.RangeFactor3(keys[k], anchor_key(int(a)), measured, noise))
         if n == 2 and cfg.lever is not None:
@@ -303,7 +315,9 @@ class OnlineGO:
             for k in range(n):
                 graph.add(gtsam.PriorFactorPoint3(keys[k], np.asarray(init[k], float), noise))
         stamps = {kk: float(t) for kk in keys}
-        if fixed:
+        if biased:
+            stamps.update({bias_key(a): float(t) for a in range(len(self.anchors))})  # never marginalized
+        elif fixed:
             stamps[clock] = float(t)
         else:
             stamps.update({anchor_key(a): float(t) for a in range(len(self.anchors))})  # never marginalized
@@ -332,6 +346,16 @@ class OnlineGO:
             self._offsets[self._n_offsets % len(self._offsets)] = raw - est
             self._n_offsets += 1
         return est
+
+    def anchor_bias(self) -> np.ndarray:
+        """(A,) the smoother's range bias per anchor (m; zeros with ``go.online_anchor_bias`` off)."""
+        if self.cfg.online_anchor_bias is None:
+            return np.zeros(len(self.anchors))
+        try:
+            return np.array([self.smoother.calculateEstimateDouble(bias_key(a)) * SPEED_OF_LIGHT
+                             for a in range(len(self.anchors))])
+        except RuntimeError:  # no update yet: the values it started from
+            return self._bias.copy()
 
     def smoothed(self, lag: int) -> np.ndarray | None:
         """The current estimate of the row ``lag`` rows back (None if it left the smoother)."""

@@ -41,6 +41,9 @@ go:
                       # 30 s median beyond 0.5 m, uloc.baselines.health) has its ranges corrected by that
                       # estimate (online); off: chosen on the spatial hold-out, where a healthy anchor was
                       # flagged and "corrected" on the clean drive (docs/experiments.md, 2026-12-21)
+  online_anchor_bias: null  # m: a constant range bias per anchor, estimated online by the smoother under a
+                      # zero-mean prior of this sigma (each range reads its distance plus its anchor's bias;
+                      # go.gtsam_ranges=fixed); null: none. An option, in no recipe (docs/experiments.md)
   gtsam_ranges: fixed  # fixed (PseudorangeFactor to the anchor's known position, a per-step clock key pinned at 0:
                       # no key shared by all steps) | anchor_keys (RangeFactor3 to a held anchor key); fixed chosen
                       # on the spatial hold-out: online 4.427 against 4.435 m, batch 1.121 m both; no faster in
