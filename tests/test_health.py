@@ -137,23 +137,26 @@ def test_bias_correction_brings_a_biased_anchor_back(drive, clean):
 
 def test_anchor_bias_states_hold_a_biased_anchor_within_1_3x(drive, clean):
     """go.online_anchor_bias: each anchor's range bias a key of the smoother (under a 0.5 m
-    prior). A +1 m bias on the busiest anchor is estimated within 0.2 m and costs at most 1.3x
-    the clean RMSE (1.04x here; 1.56x without the bias keys), and on the clean drive the biases
-    stay within 0.2 m of zero."""
+    prior, learned from tags that hear four anchors or more). A +1 m bias on the busiest anchor
+    is estimated within 0.2 m and costs at most 1.3x the clean RMSE (1.06x here, 1.04x learned
+    from every range; 1.56x without the bias keys), and on the clean drive the biases stay
+    within 0.2 m of zero."""
     from dataclasses import replace
 
     from uloc.errors import OptionError
 
     anchors, t, pos, _, _, ground = drive
     a = busiest(drive[3])
-    cfg = replace(CFG, online_anchor_bias=0.5)
-    results = {}
-    for name, ranges in (("clean", drive[3]), ("biased", faulty(drive, {"kind": "bias", "anchor": a, "meters": 1.0}))):
-        online = OnlineGO(anchors, cfg, 2, ground=ground)
-        results[name] = (np.stack([online.update(t[i], ranges[i]) for i in range(len(t))]), online.anchor_bias())
-    assert np.abs(results["clean"][1]).max() < 0.2, results["clean"][1]
-    assert abs(results["biased"][1][a] - 1.0) < 0.2, results["biased"][1]
-    assert rmse_mid(results["biased"][0], pos) <= 1.3 * rmse_mid(clean[0], pos)
+    biased = faulty(drive, {"kind": "bias", "anchor": a, "meters": 1.0})
+    for frm in (4, 1):
+        cfg = replace(CFG, online_anchor_bias=0.5, online_anchor_bias_from=frm)
+        results = {}
+        for name, ranges in (("clean", drive[3]), ("biased", biased)):
+            online = OnlineGO(anchors, cfg, 2, ground=ground)
+            results[name] = (np.stack([online.update(t[i], ranges[i]) for i in range(len(t))]), online.anchor_bias())
+        assert np.abs(results["clean"][1]).max() < 0.2, (frm, results["clean"][1])
+        assert abs(results["biased"][1][a] - 1.0) < 0.2, (frm, results["biased"][1])
+        assert rmse_mid(results["biased"][0], pos) <= 1.3 * rmse_mid(clean[0], pos), frm
     assert not OnlineGO(anchors, CFG, 2, ground=ground).anchor_bias().any()  # off: no bias keys
     with pytest.raises(OptionError, match="online_anchor_bias=0.5: needs go.gtsam_ranges=fixed"):
         replace(CFG, online_anchor_bias=0.5, gtsam_ranges="anchor_keys").check()

@@ -67,6 +67,9 @@ class GOConfig:
     # online, go.gtsam_ranges=fixed: a range bias per anchor estimated by the smoother (m: the
     # zero-mean prior's sigma; None: off): each range of anchor a reads its distance plus b_a
     online_anchor_bias: float | None = _DEFAULTS["online_anchor_bias"]
+    # ... learned from the ranges of a tag that hears at least this many anchors at the row; its
+    # other ranges enter less the current estimate
+    online_anchor_bias_from: int = _DEFAULTS["online_anchor_bias_from"]
     # GTSAM (batch and online): a range as "anchor_keys" (RangeFactor3 to the anchor's key, held
     # fixed) or "fixed" (PseudorangeFactor to the anchor's known position with a per-step clock
     # key pinned at 0: no key shared by every step, so the online smoother's tree stays a chain)
@@ -224,6 +227,7 @@ class GOConfig:
         if not isinstance(self.online_bias_correction, bool):
             bad("online_bias_correction", "true or false")
         real("online_anchor_bias", optional=True, what="a bias sigma in metres > 0")
+        count("online_anchor_bias_from", 1, "a number of anchors >= 1")
         if self.online_anchor_bias is not None and self.gtsam_ranges != "fixed":
             bad("online_anchor_bias", "needs go.gtsam_ranges=fixed (the bias is the anchor's clock key)")
         if self.gtsam_ranges not in ("anchor_keys", "fixed"):

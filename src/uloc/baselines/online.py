@@ -29,7 +29,13 @@ whose timestamps are renewed each row, so the smoother never marginalizes them, 
 range factors share these keys. With ``fixed`` (the default) a range is a ``PseudorangeFactor``
 to the anchor's known position with a clock key of its row pinned at zero (a prior of 1e-12 s,
 0.3 mm of range): the same residual, and no key shared across rows (as accurate on the spatial
-hold-out; iSAM2's update takes as long in the localizer: docs/experiments.md).
+hold-out; iSAM2's update takes as long in the localizer: docs/experiments.md). With
+``go.online_anchor_bias`` (``fixed`` only) the clock key of a range of anchor a is instead a key
+of that anchor, under a zero-mean prior and never marginalized: the smoother estimates a constant
+range bias per anchor (:meth:`OnlineGO.anchor_bias`), from the ranges of the tags that hear at
+least ``go.online_anchor_bias_from`` anchors at the row; the other ranges enter less the current
+estimates. Off, and in no recipe: on the spatial hold-out it made the clean drives worse
+(docs/experiments.md).
 
 Restarts: a row whose update fails (GTSAM's fixed-lag smoother has known marginalization
 failures), a track that lost every anchor for longer than ``go.online_reset`` seconds, and a lost
@@ -107,6 +113,7 @@ class OnlineGO:
         # which anchors look dead or biased, over the whole drive (a new track keeps it)
         self.monitor = AnchorMonitor(self.anchors, place)
         self._bias = np.zeros(A)  # the anchors' range biases (m) at the end of the last track (online_anchor_bias)
+        self._bias_now = self._bias  # and after the last row's update
         self._start()
 
     # -- the smoother ---------------------------------------------------------------------
@@ -127,6 +134,7 @@ class OnlineGO:
             for a in range(len(self.anchors)):
                 graph.add(gtsam.PriorFactorDouble(bias_key(a), 0.0, prior))
                 values.insert(bias_key(a), float(self._bias[a] / SPEED_OF_LIGHT))
+            self._bias_now = self._bias.copy()
         self._pending = (graph, values)
         self._n_offsets = 0  # the learner's offsets from the track that ended
         self._track: list[int] = []  # the rows (key bases) in the current smoother, oldest first
@@ -267,7 +275,9 @@ class OnlineGO:
         sigma = cfg.sigma_range * rel
         fixed = cfg.gtsam_ranges == "fixed"
         biased = cfg.online_anchor_bias is not None  # a range's clock key is then its anchor's bias
-        if fixed and not biased:  # the row's clock key, pinned: the pseudorange is then the range
+        # the tags whose ranges teach the biases; the others' ranges enter less the current estimates
+        teach = heard.sum(axis=-1) >= cfg.online_anchor_bias_from if biased else np.zeros(n, bool)
+        if fixed and not teach.all():  # the row's clock key, pinned: the pseudorange is then the range
             clock = clock_key(row)
             values.insert(clock, 0.0)
             graph.add(gtsam.PriorFactorDouble(clock, 0.0, CLOCK_PIN))
@@ -277,9 +287,11 @@ class OnlineGO:
             noise = robust(gtsam.noiseModel.Isotropic.Sigma(1, float(sigma[k, a] / self.scale[a])), cfg.loss,
                            cfg.f_scale)
             measured = float((ranges[k, a] - self.offset[a]) / self.scale[a])
-            if fixed:
-                graph.add(gtsam.PseudorangeFactor(keys[k], bias_key(int(a)) if biased else clock, measured,
-                                                  self.anchors[a], 0.0, noise))
+            if fixed and teach[k]:
+                graph.add(gtsam.PseudorangeFactor(keys[k], bias_key(int(a)), measured, self.anchors[a], 0.0, noise))
+            elif fixed:
+                measured -= float(self._bias_now[a]) if biased else 0.0
+                graph.add(gtsam.PseudorangeFactor(keys[k], clock, measured, self.anchors[a], 0.0, noise))
             else:
                 graph.add(gtsam.RangeFactor3(keys[k], anchor_key(int(a)), measured, noise))
         if n == 2 and cfg.lever is not None:
@@ -315,12 +327,10 @@ class OnlineGO:
             for k in range(n):
                 graph.add(gtsam.PriorFactorPoint3(keys[k], np.asarray(init[k], float), noise))
         stamps = {kk: float(t) for kk in keys}
-        if biased:
-            stamps.update({bias_key(a): float(t) for a in range(len(self.anchors))})  # never marginalized
-        elif fixed:
+        if fixed and not teach.all():
             stamps[clock] = float(t)
-        else:
-            stamps.update({anchor_key(a): float(t) for a in range(len(self.anchors))})  # never marginalized
+        if biased or not fixed:  # the anchors' bias keys, or the anchor keys: never marginalized
+            stamps.update({(bias_key(a) if biased else anchor_key(a)): float(t) for a in range(len(self.anchors))})
         try:
             self.smoother.update(graph, values, stamps)
             est = np.stack([self.smoother.calculateEstimatePoint3(kk) for kk in keys])
@@ -339,6 +349,8 @@ class OnlineGO:
             est = np.asarray(init, float)
         else:
             self._track.append(row)
+            if biased and teach.any():  # the estimates the next rows' other ranges are corrected by
+                self._bias_now = self.anchor_bias()
         self._held = self._held + 1 if most >= 3 else 0
         self._history.append((row, t, est))
         self.monitor.update(t, observed, est)

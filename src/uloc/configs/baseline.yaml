@@ -44,6 +44,9 @@ go:
   online_anchor_bias: null  # m: a constant range bias per anchor, estimated online by the smoother under a
                       # zero-mean prior of this sigma (each range reads its distance plus its anchor's bias;
                       # go.gtsam_ranges=fixed); null: none. An option, in no recipe (docs/experiments.md)
+  online_anchor_bias_from: 4  # the biases learn from the ranges of a tag that hears at least this many anchors
+                      # at the row (4: one more than a 3-D position needs); its other ranges enter less the
+                      # current estimates (1: every range teaches them)
   gtsam_ranges: fixed  # fixed (PseudorangeFactor to the anchor's known position, a per-step clock key pinned at 0:
                       # no key shared by all steps) | anchor_keys (RangeFactor3 to a held anchor key); fixed chosen
                       # on the spatial hold-out: online 4.427 against 4.435 m, batch 1.121 m both; no faster in
