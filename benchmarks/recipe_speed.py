@@ -1,7 +1,7 @@
 """The best recipe's geometric stage, scipy against GTSAM side by side, and the online per-row cost.
 
     ULOC_DATA_DIR=../shared/data python benchmarks/recipe_speed.py --learned <predictions.csv>
-        --ckpt <learner.ckpt> [--json] [--skip-scipy] [--online-only] [--rows 2000] [--n-jobs 2]
+        --ckpt <learner.ckpt> [--json] [--skip-scipy] [--screen] [--online-only] [--rows 2000] [--n-jobs 2]
 
 * offline: GO of ``recipe=mcd_best`` (power and place range models, motion priors per second,
   stitched windows, the learned prior from ``--learned``, a learner run's predictions.csv on the
@@ -9,6 +9,7 @@
   ``go.backend=gtsam`` and once with ``go.backend=scipy``, one after the other in this run, each
   in ``--n-jobs`` processes (default 2: the four sequences over two cores); the stage's seconds
   (fitting the range models included) and per-sequence RMSE of each;
+* with ``--screen``, also GTSAM with ``go.map_start_screen=true`` (``offline_s_gtsam_screen``);
 * online: the localizer of ``recipe=mcd_best_online`` (:mod:`uloc.tasks.localizer`: the learner
   from ``--ckpt`` and GO online, as ``predict recipe=mcd_best_online --stream`` runs it) over the
   first ``--rows`` rows of ntu_day_02 on one thread: the per-row latency (median, p99), the
@@ -36,14 +37,19 @@ from pathlib import Path
 import numpy as np
 
 
-def _geometry(backend: str, learned: str | None, out: Path, n_jobs: int) -> tuple[float, dict]:
+def _geometry(name: str, learned: str | None, out: Path, n_jobs: int) -> tuple[float, dict]:
+    """The offline stage as ``name``: gtsam, scipy, or gtsam_screen (GTSAM with
+    ``go.map_start_screen=true``)."""
     from hydra import compose, initialize_config_module
 
     from uloc.tasks.baseline import baseline
 
+    backend = name.removesuffix("_screen")
     overrides = ["data=mcd", "method=go", "ranging.model=power", "ranging.place_cell=10", "go.motion_dt=time",
                  "go.sigma_stitch=0.1", f"go.backend={backend}", f"n_jobs={n_jobs}", "logger=none",
-                 f"paths.output_dir={out / backend}"]
+                 f"paths.output_dir={out / name}"]
+    if name.endswith("_screen"):
+        overrides.append("go.map_start_screen=true")
     if learned:
         overrides.append(f"learned={learned}")
     with initialize_config_module(config_module="uloc.configs", version_base="1.3"):
@@ -105,6 +111,8 @@ def main(argv=None) -> int:
     ap.add_argument("--n-jobs", type=int, default=2, help="processes for the offline stage (the four sequences)")
     ap.add_argument("--skip-scipy", action="store_true", help="GTSAM only (the scipy stage takes ~25-35 min)")
     ap.add_argument("--online-only", action="store_true", help="only the online per-row latency")
+    ap.add_argument("--screen", action="store_true",
+                    help="also GTSAM with the map start's alternatives screened (go.map_start_screen=true)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     os.environ.setdefault("ULOC_NUM_THREADS", "1")
@@ -119,10 +127,11 @@ def main(argv=None) -> int:
     import contextlib
 
     with contextlib.redirect_stdout(sys.stderr):  # the tasks' own tables: stdout keeps the result alone
-        for backend in () if args.online_only else ("gtsam", *(() if args.skip_scipy else ("scipy",))):
-            seconds, rmse = _geometry(backend, args.learned, out, args.n_jobs)
-            result[f"offline_s_{backend}"] = round(seconds, 1)
-            result[f"rmse_{backend}"] = rmse
+        stages = ("gtsam", *(("gtsam_screen",) if args.screen else ()), *(() if args.skip_scipy else ("scipy",)))
+        for name in () if args.online_only else stages:
+            seconds, rmse = _geometry(name, args.learned, out, args.n_jobs)
+            result[f"offline_s_{name}"] = round(seconds, 1)
+            result[f"rmse_{name}"] = rmse
         result.update(_online(args.rows, args.ckpt))
     if args.json:
         print(json.dumps(result))

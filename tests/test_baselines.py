@@ -429,6 +429,13 @@ def test_map_start_picks_the_solution_on_the_prior_map():
         graph_optimize(t, ranges, anchors, truth, cfg=GOConfig.plain(**kw), ground=ground))
     with pytest.raises(ValueError, match="map_start"):
         graph_optimize(t, ranges, anchors, start, cfg=GOConfig.plain(map_start=20.0), ground=ground)
+    # screened (go.map_start_screen): each start solved briefly first, the best on the map in full;
+    # a second start, off the map beyond the mirror, is screened out
+    farther = start.copy()
+    farther[:200, 0] = mirror + np.array([0.0, -20.0, 0.0])
+    screened = graph_optimize(t, ranges, anchors, start, cfg=GOConfig.plain(map_start=20.0, map_start_screen=True, **kw),
+                              ground=ground, alternatives=[farther, alternative])
+    assert err(screened) < 1.0, err(screened)
 
 
 def _sim_with_power(cfg, anchors, rows, rng):

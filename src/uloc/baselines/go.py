@@ -115,6 +115,10 @@ class GOConfig:
     # map because the vehicle is (an uncovered drive) where it is
     map_start: float | None = _DEFAULTS["map_start"]
     map_near: float = _DEFAULTS["map_near"]
+    # map start: each alternative solved with one robust and one gate round first, and only the
+    # one on the map with the lowest gated cost then solved in full from there (False: every
+    # alternative in full)
+    map_start_screen: bool = _DEFAULTS["map_start_screen"]
     # learned prior (None: off): each tag's position tied to a learned model's estimate at that
     # step (``graph_optimize(..., learned=...)``; the CLI reads a fit run's predictions.csv),
     # whitened by sigma_learned m, with a Huber loss of threshold learned_f_scale sigmas on the
@@ -249,6 +253,8 @@ class GOConfig:
         for name in ("sigma_height", "sigma_speed", "outlier_gate", "sigma_learned", "sigma_stitch"):
             real(name, optional=True, what="a distance in metres > 0" if name != "sigma_speed" else "a speed in m/s > 0")
         real("map_start", optional=True, what="a distance in metres > 0")
+        if not isinstance(self.map_start_screen, bool):
+            bad("map_start_screen", "true or false")
         if self.map_start is not None and self.outlier_gate is None:
             raise OptionError("go.map_start needs go.outlier_gate (its gated cost compares the starts): set a gate "
                               "or go.map_start=null")
@@ -461,10 +467,15 @@ def _map_start(X, window: GOWindow, init, alternatives, cfg: GOConfig, priors) -
     off = lambda P: float(np.median(ground.distance(P[..., :2].reshape(-1, 2))))  # noqa: E731
     if off(X) <= cfg.map_start:
         return X
+    starts = [start for start in alternatives
+              if not np.array_equal(start, init)]  # equal mostly without an anchor this window does not hear
+    if cfg.map_start_screen and len(starts) > 1:  # the screen's best alone is solved in full
+        quick = replace(cfg, irls_iters=1, gate_iters=min(cfg.gate_iters, 1))
+        screened = [(Y, _gated_cost(Y, window, cfg)) for Y in (solve_window(window, s, quick, priors) for s in starts)]
+        screened = [(Y, c) for Y, c in screened if off(Y) <= cfg.map_near]
+        starts = [min(screened, key=lambda yc: yc[1])[0]] if screened else []
     best, best_cost = X, _gated_cost(X, window, cfg)
-    for start in alternatives:
-        if np.array_equal(start, init):
-            continue  # mostly: without an anchor this window does not hear; adds nothing
+    for start in starts:
         Y = solve_window(window, start, cfg, priors)
         if off(Y) <= cfg.map_near:
             cost = _gated_cost(Y, window, cfg)
