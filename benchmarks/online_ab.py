@@ -18,11 +18,11 @@ from __future__ import annotations
 import argparse
 import contextlib
 import importlib.util
-import json
 import os
 import sys
 
 import numpy as np
+from recipe_speed import emit, machine  # benchmarks/ is this script's sys.path[0]
 
 
 def main(argv=None) -> int:
@@ -74,17 +74,8 @@ def main(argv=None) -> int:
     ratio = np.array([p[0] for p in passes["this"]]) / np.array([p[0] for p in passes["other"]])
     result["this_over_other_median"] = round(float(np.median(ratio)), 3)
     result["identical_estimates"] = bool(np.array_equal(estimates["other"], estimates["this"]))
-    try:
-        from uloc.tasks.record import machine_description
-
-        result["machine"] = machine_description()
-    except Exception:  # the description is a convenience
-        pass
-    if args.json:
-        print(json.dumps(result))
-    else:
-        for k, v in result.items():
-            print(f"{k:>24}: {v}")
+    result["machine"] = machine()
+    emit(result, args.json)
     return 0
 
 

@@ -103,6 +103,26 @@ def _online(rows: int, ckpt: str | None) -> dict:
     return result
 
 
+def machine() -> str:
+    """This machine in words (uloc's own description; the processor's name where it fails)."""
+    try:
+        from uloc.tasks.record import machine_description
+
+        return machine_description()
+    except Exception:  # the description is a convenience
+        return platform.processor() or platform.machine()
+
+
+def emit(result: dict, as_json: bool) -> None:
+    """The benchmark's result on stdout: one JSON line, or one aligned ``key: value`` per line."""
+    if as_json:
+        print(json.dumps(result))
+        return
+    width = max(map(len, result), default=0)
+    for k, v in result.items():
+        print(f"{k:>{width}}: {v}")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--learned", help="a learner run's predictions.csv on the MCD test split (the learned prior)")
@@ -117,13 +137,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     os.environ.setdefault("ULOC_NUM_THREADS", "1")
     out = Path("/tmp/uloc-recipe-speed")
-    result = {"machine": platform.processor() or platform.machine(), "learned_prior": bool(args.learned)}
-    try:
-        from uloc.tasks.record import machine_description
-
-        result["machine"] = machine_description()
-    except Exception:  # the description is a convenience
-        pass
+    result = {"machine": machine(), "learned_prior": bool(args.learned)}
     import contextlib
 
     with contextlib.redirect_stdout(sys.stderr):  # the tasks' own tables: stdout keeps the result alone
@@ -133,11 +147,7 @@ def main(argv=None) -> int:
             result[f"offline_s_{name}"] = round(seconds, 1)
             result[f"rmse_{name}"] = rmse
         result.update(_online(args.rows, args.ckpt))
-    if args.json:
-        print(json.dumps(result))
-    else:
-        for k, v in result.items():
-            print(f"{k:>22}: {v}")
+    emit(result, args.json)
     return 0
 
 
