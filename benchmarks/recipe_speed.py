@@ -60,9 +60,9 @@ def _geometry(name: str, learned: str | None, out: Path, n_jobs: int) -> tuple[f
                                       if k.startswith("test/rmse/")}
 
 
-def _online(rows: int, ckpt: str | None) -> dict:
-    """The online localizer of ``recipe=mcd_best_online`` (the learner from ``ckpt``, else GO
-    online without it) over the first ``rows`` rows of ntu_day_02, one thread: per-row latency."""
+def _online(rows: int, ckpt: str) -> dict:
+    """The online localizer of ``recipe=mcd_best_online`` (the learner from ``ckpt``) over the
+    first ``rows`` rows of ntu_day_02, one thread: per-row latency."""
     import torch
     from hydra import compose, initialize_config_module
 
@@ -72,8 +72,6 @@ def _online(rows: int, ckpt: str | None) -> dict:
     torch.set_num_threads(1)
     with initialize_config_module(config_module="uloc.configs", version_base="1.3"):
         cfg = compose("predict", overrides=["recipe=mcd_best_online", "input=-"])
-        if ckpt is None:
-            raise SystemExit("--ckpt <the learner's checkpoint> is needed for the online latency (learner included)")
         loc, dm, _ = localizer.from_recipe(cfg.recipe, ckpt)
     seq = next(s for s in dm.load_sequences("test") if s.name == "ntu_day_02").slice(0, rows)
     result = {}
@@ -135,6 +133,12 @@ def main(argv=None) -> int:
                     help="also GTSAM with the map start's alternatives screened (go.map_start_screen=true)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
+    # checked before the offline stages (minutes), not after them
+    for flag, path in (("--ckpt", args.ckpt), ("--learned", args.learned)):
+        if path is not None and not Path(path).is_file():
+            ap.error(f"{flag} {path}: file not found")
+    if args.ckpt is None:
+        ap.error("--ckpt <the learner's checkpoint> is needed for the online latency (learner included)")
     os.environ.setdefault("ULOC_NUM_THREADS", "1")
     out = Path("/tmp/uloc-recipe-speed")
     result = {"machine": machine(), "learned_prior": bool(args.learned)}
