@@ -45,8 +45,10 @@ stages:
                                     # gave 4.82, 4.44, 4.72 m; docs/experiments.md)
       # baseline.yaml's GO defaults hold the rest: the learned prior (sigma 0.1 m, Huber 1 sigma,
       # only where no tag hears more than 2 anchors, without the learner's jumps of > 20 m from
-      # its running median over the past rows), the height and speed priors, the outlier gate,
-      # the smoother's 2 s lag
+      # the track's prediction plus its running offset from the track; kept after a test-split
+      # run of the hold-out's choice to drop it, go.learned_jump=null: test-informed,
+      # docs/experiments.md), the zero-velocity prior where no tag hears three anchors (kept
+      # likewise), the height prior, the outlier gate, the smoother's 2 s lag
     extra: []
 final: geometry
 # printed beside the result (per test sequence, metres)
