@@ -18,6 +18,7 @@ import argparse
 import difflib
 import math
 import re
+import statistics
 import sys
 from pathlib import Path
 
@@ -183,38 +184,66 @@ def mcd_best_range() -> str:
             f"ULOC {paper} m ({per_seed}).")
 
 
+def _over(g: Group, seeds: list[int], metric: str) -> str:
+    """``mean ± std`` of ``metric`` over ``seeds`` of ``g`` (ddof=1, as ``seed_stats``; one seed:
+    its value)."""
+    values = [g.per_seed[s][metric] for s in seeds]
+    if len(values) == 1:
+        return f"{values[0]:.2f}"
+    return f"{statistics.mean(values):.2f} ± {statistics.stdev(values):.2f}"
+
+
+def _per_seed(g: Group, seeds: list[int], metric: str) -> str:
+    return " / ".join(g.seed(s, metric) for s in seeds)
+
+
+def _uncovered_over(g: Group, seeds: list[int]) -> str:
+    return " / ".join(f"{statistics.mean(g.per_seed[s][f'test/rmse_uncovered/{q}'] for s in seeds):.2f}"
+                      for q in UNCOVERED)
+
+
+def _seeds_text(seeds: list[int]) -> str:
+    if len(seeds) > 2 and seeds == list(range(seeds[0], seeds[-1] + 1)):
+        return f"seeds {seeds[0]}–{seeds[-1]}"
+    return ("seed " if len(seeds) == 1 else "seeds ") + ", ".join(map(str, seeds))
+
+
 def mcd_run_seeds() -> str:
-    """The ``run`` result files: recipe=mcd_best per seed against the same seed of the two-step
-    files, and recipe=go (the geometry alone)."""
+    """The ``run`` result files: recipe=mcd_best over its seeds (and each seed's value) against
+    the two-step files of the same seeds, and recipe=go (the geometry alone)."""
     run, old, go = group("run_best"), group("best"), group("run_go")
-    head = (["sequence"] + [f"`run recipe=mcd_best`, seed {s}" for s in run.seeds]
-            + [f"two-step files, seed {s}" for s in run.seeds] + [f"`run recipe=go`, {seeds_name('run_go')}",
-                                                                 "paper ULOC"])
+    seeds = run.seeds
+    label = _seeds_text(seeds)
+    head = ["sequence", f"`run recipe=mcd_best`, {label}", "per seed", f"two-step files, {label}",
+            f"`run recipe=go`, {seeds_name('run_go')}", "paper ULOC"]
     rows = []
     for seq in MCD:
         key = f"test/rmse/{seq}"
-        rows.append([seq] + [run.seed(s, key) for s in run.seeds] + [old.seed(s, key) for s in run.seeds]
-                    + [go.cell(key), f"{PAPER_MCD['ULOC'][seq]:.2f}"])
-    rows.append(["frame G, overall"] + [run.seed(s, "test/rmse_G") for s in run.seeds]
-                + [old.seed(s, "test/rmse_G") for s in run.seeds] + [go.cell("test/rmse_G"), "–"])
-    rows.append(["uncovered day_10 / night_04"] + [run.uncovered(s) for s in run.seeds]
-                + [old.uncovered(s) for s in run.seeds] + [go.uncovered(), "–"])
+        rows.append([seq, _over(run, seeds, key), _per_seed(run, seeds, key), _over(old, seeds, key),
+                     go.cell(key), f"{PAPER_MCD['ULOC'][seq]:.2f}"])
+    rows.append(["frame G, overall", _over(run, seeds, "test/rmse_G"), _per_seed(run, seeds, "test/rmse_G"),
+                 _over(old, seeds, "test/rmse_G"), go.cell("test/rmse_G"), "–"])
+    rows.append(["uncovered day_10 / night_04 (mean)", _uncovered_over(run, seeds), "–", _uncovered_over(old, seeds),
+                 go.uncovered(), "–"])
     return table(head, rows)
 
 
 def mcd_online() -> str:
-    """recipe=mcd_best_online per seed (paper metric and frame G) beside recipe=mcd_best's same
-    seeds and the paper's ULOC, with the online/batch ratio."""
+    """recipe=mcd_best_online over its seeds (paper metric, each seed's value, frame G) beside
+    recipe=mcd_best's same seeds, the worst seed's online/batch ratio, and the paper's ULOC."""
     on, run = group("run_online"), group("run_best")
-    head = (["sequence"] + [f"online, seed {s}" for s in on.seeds] + [f"online frame G, seed {s}" for s in on.seeds]
-            + [f"batch (`mcd_best`), seed {s}" for s in on.seeds] + ["paper ULOC"])
+    seeds = [s for s in on.seeds if s in run.per_seed]
+    label = _seeds_text(seeds)
+    head = ["sequence", f"online, {label}", "per seed", "online frame G", f"batch (`mcd_best`), {label}",
+            "online ÷ batch, worst seed", "paper ULOC"]
     rows = []
     for seq in MCD:
-        rows.append([seq] + [on.seed(s, f"test/rmse/{seq}") for s in on.seeds]
-                    + [on.seed(s, f"test/rmse_G/{seq}") for s in on.seeds]
-                    + [run.seed(s, f"test/rmse/{seq}") for s in on.seeds] + [f"{PAPER_MCD['ULOC'][seq]:.2f}"])
-    rows.append(["uncovered day_10 / night_04"] + [on.uncovered(s) for s in on.seeds] + ["–"] * len(on.seeds)
-                + [run.uncovered(s) for s in on.seeds] + ["–"])
+        key = f"test/rmse/{seq}"
+        worst = max(on.per_seed[s][key] / run.per_seed[s][key] for s in seeds)
+        rows.append([seq, _over(on, seeds, key), _per_seed(on, seeds, key), _over(on, seeds, f"test/rmse_G/{seq}"),
+                     _over(run, seeds, key), f"{worst:.2f}×", f"{PAPER_MCD['ULOC'][seq]:.2f}"])
+    rows.append(["uncovered day_10 / night_04 (mean)", _uncovered_over(on, seeds), "–", "–",
+                 _uncovered_over(run, seeds), "–", "–"])
     return table(head, rows)
 
 
