@@ -184,3 +184,46 @@ def test_the_learner_carries_the_motion_where_its_prior_acts():
     acts, so through the two-anchor stretch the track keeps up with the vehicle (no restart)."""
     online, err = _gap_then_two_anchors(None, "unlearned")
     assert online.restarts == 0 and err[100:].max() < 1.5
+
+
+def test_the_online_map_start_moves_a_start_off_the_map_onto_it():
+    """Parked for 10 s with anchor 2's range a multipath one that fits the mirror point (across
+    anchors 0-1's line, 60 m off the path driven), and only anchors 0-2 heard in the first second:
+    the track starts at the mirror, and the gate then holds it there. ``go.online_map_start``
+    re-solves its last rows from multilateration without each anchor and moves it onto the map
+    (the path), within seconds; off, it stays off until the vehicle drives. With a map through
+    the mirror instead, nothing moves; with fewer than three anchors heard, it does not act."""
+    from uloc.baselines.go import GroundMap
+
+    anchors = np.array([[0.0, 0, 5], [100, 0, 5], [50, 100, 5], [0, 100, 8], [100, 100, -3], [-50, 50, 2]])
+    t = np.arange(400) * 0.05
+    truth = np.zeros((400, 1, 3))
+    truth[:, 0, 0] = 50 + 2.0 * np.clip(t - 10, 0, None)
+    truth[:, 0, 1] = 30.0
+    mirror = np.array([50.0, -30, 0])
+    ranges = np.linalg.norm(truth[:, :, None] - anchors[None, None], axis=-1)
+    ranges[:200, :, 4] = 0.0
+    ranges[200:, :, 5] = 0.0
+    ranges[:200, 0, 2] = np.linalg.norm(mirror - anchors[2])
+    ranges[:20, :, 3] = ranges[:20, :, 5] = 0.0  # the first second: anchors 0-2, which fit the mirror
+
+    def run(cfg, ground, r=ranges):
+        online = OnlineGO(anchors, cfg.check(), 1, ground=ground)
+        est = np.stack([online.update(t[i], r[i]) for i in range(len(t))])
+        return np.linalg.norm(est[:, 0, :2] - truth[:, 0, :2], axis=1), online.map_starts
+
+    cfg = replace(CFG, backend="gtsam", lever=None, map_start=20.0)
+    on_map = GroundMap(truth[:, 0])
+    err, moved = run(cfg, on_map)
+    assert moved == 0 and np.median(err[60:200]) > 50  # off: held at the mirror while parked
+    err, moved = run(replace(cfg, online_map_start=30.0), on_map)
+    assert moved >= 1 and np.median(err[60:200]) < 1.0, (moved, np.median(err[60:200]))
+    err, moved = run(replace(cfg, online_map_start=30.0), GroundMap(truth[:, 0] + np.array([0.0, -60, 0])))
+    assert moved == 0  # a map through the mirror: the track there is on it
+    two = ranges.copy()
+    two[:200, :, 3:] = 0.0  # anchors 0-2 only while parked: never three anchors that decide
+    two[:200, :, 2] = 0.0
+    _, moved = run(replace(cfg, online_map_start=30.0), on_map, two)
+    assert moved == 0
+    with pytest.raises(ValueError, match="online_map_start"):
+        replace(cfg, online_map_start=30.0, map_start=None).check()

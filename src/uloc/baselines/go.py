@@ -59,6 +59,13 @@ class GOConfig:
     # motion there, where a moving vehicle's track would otherwise be held back)
     online_speed_prior: str = _DEFAULTS["online_speed_prior"]
     online_keep: int = _DEFAULTS["online_keep"]
+    # online: over a track's first online_map_start s (None: off), once a second, a track that
+    # lies more than map_start m from every training position has its last online_map_start_rows
+    # rows solved again as a batch window, and from multilateration without each anchor (the
+    # batch map start's alternatives); an on-map solution that explains them at least as well
+    # starts a new track there
+    online_map_start: float | None = _DEFAULTS["online_map_start"]
+    online_map_start_rows: int = _DEFAULTS["online_map_start_rows"]
     # online: the learner's estimate at every row, or only at the rows where its prior acts
     online_learner: str = _DEFAULTS["online_learner"]
     # online: the ranges of an anchor that the anchor monitor (uloc.baselines.health) flags as
@@ -224,6 +231,12 @@ class GOConfig:
         real("online_reset", what="a time in seconds > 0")
         real("online_lost", optional=True, what="a distance in metres > 0")
         count("online_keep", 3, "a number of rows >= 3")
+        real("online_map_start", optional=True, what="a time in seconds > 0")
+        count("online_map_start_rows", 3, "a number of rows >= 3")
+        if self.online_map_start is not None and self.map_start is None:
+            bad("online_map_start", "needs go.map_start (its off-map distance)")
+        if self.online_map_start is not None and self.outlier_gate is None:
+            bad("online_map_start", "needs go.outlier_gate (the gated cost that compares the solutions)")
         if self.online_learner not in ("every", "prior"):
             bad("online_learner", "choose every or prior")
         if self.online_speed_prior not in ("few", "unlearned"):
@@ -296,7 +309,8 @@ class GOConfig:
 #: :meth:`GOConfig.plain`: the optional priors off, the learned prior at every step and raw
 PLAIN = {"sigma_height": None, "sigma_speed": None, "outlier_gate": None, "map_start": None, "sigma_learned": None,
          "learned_max_anchors": None, "learned_jump": None, "sigma_road": None, "sigma_stitch": None,
-         "learned_smooth": None, "learned_sigma_ref": None, "online_lost": None, "priors": {}}
+         "learned_smooth": None, "learned_sigma_ref": None, "online_lost": None, "online_map_start": None,
+         "priors": {}}
 
 
 def gate_learned(learned: np.ndarray, cfg: GOConfig) -> np.ndarray:
@@ -459,7 +473,7 @@ def _gated_cost(X, window: GOWindow, cfg: GOConfig) -> float:
     return float(np.minimum(r**2, cfg.outlier_gate**2).sum())
 
 
-def _map_start(X, window: GOWindow, init, alternatives, cfg: GOConfig, priors) -> np.ndarray:
+def map_start_solution(X, window: GOWindow, init, alternatives, cfg: GOConfig, priors) -> np.ndarray:
     """X, or the on-map solution from an alternative start that explains the ranges at least as
     well when X lies off the map (see ``GOConfig.map_start``); init, alternatives: this window's
     first start and further starts, (T, tags, 3) each."""
@@ -467,8 +481,8 @@ def _map_start(X, window: GOWindow, init, alternatives, cfg: GOConfig, priors) -
     off = lambda P: float(np.median(ground.distance(P[..., :2].reshape(-1, 2))))  # noqa: E731
     if off(X) <= cfg.map_start:
         return X
-    starts = [start for start in alternatives
-              if not np.array_equal(start, init)]  # equal mostly without an anchor this window does not hear
+    starts = [start for start in alternatives  # (init None: every alternative)
+              if init is None or not np.array_equal(start, init)]  # equal mostly without an anchor this window does not hear
     if cfg.map_start_screen and len(starts) > 1:  # the screen's best alone is solved in full
         quick = replace(cfg, irls_iters=1, gate_iters=min(cfg.gate_iters, 1))
         screened = [(Y, _gated_cost(Y, window, cfg)) for Y in (solve_window(window, s, quick, priors) for s in starts)]
@@ -516,7 +530,7 @@ def solve(problem: GOProblem, init: np.ndarray, cfg: GOConfig, progress=None, al
         window = problem.window(s, e, cfg, dt_typical, stitch)
         X = solve_window(window, out[s:e], cfg, priors)
         if cfg.map_start is not None and alternatives:
-            X = _map_start(X, window, init[s:e], alternatives(s, e) if callable(alternatives)
+            X = map_start_solution(X, window, init[s:e], alternatives(s, e) if callable(alternatives)
                            else [a[s:e] for a in alternatives], cfg, priors)
         out[s:e] = X
         if progress is not None:

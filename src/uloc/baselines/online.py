@@ -37,6 +37,12 @@ least ``go.online_anchor_bias_from`` anchors at the row; the other ranges enter 
 estimates. Off, and in no recipe: on the spatial hold-out it made the clean drives worse
 (docs/experiments.md).
 
+The map start online (``go.online_map_start``, :meth:`OnlineGO._map_start`): over a track's first
+seconds, a track off the map with at least three anchors heard has its last rows solved again as
+a batch window from the batch map start's alternatives, and an on-map solution that explains them
+at least as well starts a new track (a multipath range can put a first fix off every path, where
+the robust loss and the gate then hold it).
+
 Restarts: a row whose update fails (GTSAM's fixed-lag smoother has known marginalization
 failures), a track that lost every anchor for longer than ``go.online_reset`` seconds, and a lost
 track (``go.online_lost``, off by default: two anchors' ranges far shorter than the track allows;
@@ -48,13 +54,16 @@ counted.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections import deque
 
 import numpy as np
 
+from uloc.baselines.estimate import start as multilateration_start
 from uloc.baselines.factors import range_residuals
 from uloc.baselines.geometry import multilaterate
+from uloc.baselines.go import GOProblem, map_start_solution
 from uloc.baselines.gtsam_backend import (
     CLOCK_PIN,
     SPEED_OF_LIGHT,
@@ -114,6 +123,8 @@ class OnlineGO:
         self.monitor = AnchorMonitor(self.anchors, place)
         self._bias = np.zeros(A)  # the anchors' range biases (m) at the end of the last track (online_anchor_bias)
         self._bias_now = self._bias  # and after the last row's update
+        self._resume = None  # where a new track from the online map start begins: [(t, positions)] x 2
+        self.map_starts = 0  # tracks moved by the online map start
         self._start()
 
     # -- the smoother ---------------------------------------------------------------------
@@ -140,6 +151,11 @@ class OnlineGO:
         self._track: list[int] = []  # the rows (key bases) in the current smoother, oldest first
         self._held = 0  # rows in a row with the track held by geometry (>= 3 anchors)
         self._since_heard = 0.0
+        # the online map start: the track's last rows as they entered the graph (t, ranges, relative
+        # sigmas, the learner's positions or NaN), when the track began, when it was last checked
+        self._rows = deque(maxlen=int(self.cfg.online_map_start_rows))
+        self._track_t0: float | None = None
+        self._map_checked = -np.inf
 
     def _predict(self, t: float) -> np.ndarray | None:
         """The tags' positions at ``t`` by constant velocity from the current track's last two
@@ -249,7 +265,11 @@ class OnlineGO:
         graph, values = self._pending if self._pending is not None else (gtsam.NonlinearFactorGraph(), gtsam.Values())
         self._pending = None
         first = not self._track
-        if first or predicted is None:  # a new track: where this row puts it, else where the last one ended
+        if first and self._resume is not None:  # a track the online map start moved: on from its solution
+            (t0, p0), (t1, p1) = self._resume
+            init = p1 + (p1 - p0) * min((t - t1) / max(t1 - t0, 1e-3), 5.0)
+            self._resume = None
+        elif first or predicted is None:  # a new track: where this row puts it, else where the last one ended
             init = self._start_point(ranges, learned, self._history[-1][2] if self._history else None)
         else:
             init = predicted
@@ -352,12 +372,58 @@ class OnlineGO:
             if biased and teach.any():  # the estimates the next rows' other ranges are corrected by
                 self._bias_now = self.anchor_bias()
         self._held = self._held + 1 if most >= 3 else 0
+        if cfg.online_map_start is not None:
+            self._rows.append((t, ranges.copy(), np.array(rel, float), learned if prior_acts else np.full((n, 3), np.nan)))
+            est = self._map_start(t, est)
         self._history.append((row, t, est))
         self.monitor.update(t, observed, est)
         if raw is not None:  # the learner's offset from the track, for the jump check
             self._offsets[self._n_offsets % len(self._offsets)] = raw - est
             self._n_offsets += 1
         return est
+
+    def _map_start(self, t: float, est: np.ndarray) -> np.ndarray:
+        """The online map start (``go.online_map_start``): over the track's first seconds, once a
+        second, a track farther than ``go.map_start`` m from every training position has its last
+        rows solved again as a batch window from where the track put them and from
+        multilateration without each anchor (the batch map start, :func:`uloc.baselines.go.map_start_solution`);
+        where an on-map solution explains them at least as well, the row's estimate is that
+        solution's, and a new track starts from it at the next row. Causal: these rows only."""
+        cfg = self.cfg
+        if self._track_t0 is None:
+            self._track_t0 = t
+        if (self.ground is None or t - self._track_t0 > cfg.online_map_start or t - self._map_checked < 1.0
+                or len(self._rows) < 3 or len(self._track) < len(self._rows)):
+            return est
+        self._map_checked = t
+        if float(np.median(self.ground.distance(est[:, :2]))) <= cfg.map_start:
+            return est
+        ts, rs, rel, learned = (np.stack(a) for a in zip(*self._rows, strict=True))
+        if np.median((rs > 0).sum(axis=-1).max(axis=-1)) < 3:  # fewer anchors leave the position free:
+            return est                                          # any place explains their ranges
+        has_learned = np.isfinite(learned).all(axis=-1).any()
+        problem = GOProblem(ts, rs, self.anchors, self.scale, self.offset, rel,
+                            learned if has_learned else None, None, self.ground)
+        batch = dataclasses.replace(cfg, mode="batch")
+        window = problem.window(0, len(ts), batch, self.dt_typical)
+        track = np.stack([h[2] for h in list(self._history)[-(len(ts) - 1):]] + [est])
+        first = multilateration_start(problem, batch)
+        alternatives = [track, first]  # the track re-solved as a batch window, multilateration, and
+        for a in np.flatnonzero((rs > 0).any(axis=(0, 1))):  # multilateration without each anchor
+            without = rs.copy()
+            without[..., a] = 0.0
+            alt = multilateration_start(problem, batch, without)
+            if not any(np.array_equal(alt, b) for b in alternatives[1:]):  # (an anchor these rows never hear)
+                alternatives.append(alt)
+        Y = map_start_solution(track, window, None, alternatives, batch, ())
+        if Y is track:
+            return est
+        self.map_starts += 1
+        self.restarts += 1
+        self._start()
+        self._track_t0 = ts[0]  # the same track's start, so that the check does not begin again
+        self._resume = [(float(ts[-2]), Y[-2]), (float(ts[-1]), Y[-1])]
+        return Y[-1]
 
     def anchor_bias(self) -> np.ndarray:
         """(A,) the smoother's range bias per anchor (m; zeros with ``go.online_anchor_bias`` off)."""
@@ -399,7 +465,8 @@ def solve_online(problem, cfg, progress=None, place=None) -> tuple[np.ndarray, t
         if progress is not None and (i + 1) % every == 0:
             progress((i + 1) // every, (T + every - 1) // every)
     if online.restarts:
-        log.info("online GO: %d restart(s) over %d rows", online.restarts, T)
+        log.info("online GO: %d restart(s) over %d rows%s", online.restarts, T,
+                 f", {online.map_starts} of them by the online map start" if online.map_starts else "")
     flags = online.monitor.flags()
     if flags:
         log.info("online GO: anchors flagged at the end: %s", online.monitor.describe(flags))

@@ -34,6 +34,11 @@ go:
                       # then on the test split seed 0 went from 1.45/7.73/10.99/2.14 to 1.79/8.29/12.60/4.27 m
                       # (docs/experiments.md, 2026-12-21, last)
   online_keep: 200    # rows of estimates kept for smoothed(lag) (online)
+  online_map_start: null  # s: over a track's first this many seconds, once a second, a track farther than
+                      # map_start m from every training position has its last online_map_start_rows rows
+                      # solved again from the batch map start's alternatives, and an on-map solution that
+                      # explains them as well starts a new track there (null: off; online)
+  online_map_start_rows: 40  # rows (2 s at 20 Hz) of that re-solve
   online_learner: every  # every | prior: the learner's estimate taken at every row, or only at the rows where
                       # its prior acts (learned_max_anchors), which are then also the rows of the jump check's
                       # running median; a localizer then runs its learner only there (online)
