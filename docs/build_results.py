@@ -53,9 +53,11 @@ GROUPS = {
     "prior_time": (["results/2026-12-1?/mcd_go_power_prior_time_seed*.json"], None),
     "prior_time_stitch": (["results/2026-12-14/mcd_go_power_prior_time_stitch_seed*.json"], None),
     "best": (["results/2026-12-14/mcd_go_power_place_prior_time_stitch_seed*.json"], None),
-    "run_best": (["results/2026-12-20/mcd_best_seed*.json"], None),
+    "run_best": (["results/2026-12-20/mcd_best_seed*.json", "results/2026-12-21/mcd_best_seed*.json"], None),
     "run_go": (["results/2026-12-20/recipe_go_seed*.json"], None),
-    "run_online": (["results/2026-12-21/mcd_best_online_fixed_seed*.json"], None),
+    "run_online": (["results/2026-12-21/mcd_best_online_seed[0-9].json"], None),
+    # recipe=mcd_best_online before the online map start (its learners, seeds 0 and 1, are gone)
+    "run_online_before": (["results/2026-12-21/mcd_best_online_fixed_seed*.json"], None),
     "cv_go": (["results/2026-12-21/cv_go_seed*.json"], None),
     "calibrated": (["results/2026-12-21/mcd_best_calibrated_seed*.json"], None),
     "robust_online": (["results/2026-12-21/robustness_mcd_best_online_seed*.json"], None),
@@ -321,11 +323,12 @@ def _robustness(name: str, other: str | None = None, other_title: str = "") -> s
 
 
 def mcd_robust_online() -> str:
-    """recipe=mcd_robust_online per seed beside recipe=mcd_best_online's same seeds (clean test split)."""
-    rob, alone, on = group("run_robust"), group("run_robust_learner"), group("run_online")
+    """recipe=mcd_robust_online per seed beside recipe=mcd_best_online's same seeds as it was when
+    they ran, before the online map start (clean test split)."""
+    rob, alone, on = group("run_robust"), group("run_robust_learner"), group("run_online_before")
     seeds = [s for s in rob.seeds if s in on.seeds]
     head = (["sequence"] + [f"`mcd_robust_online`, seed {s}" for s in seeds] + [f"its learner alone, seed {s}" for s in seeds]
-            + [f"`mcd_best_online`, seed {s}" for s in seeds] + ["paper ULOC"])
+            + [f"`mcd_best_online` before the online map start, seed {s}" for s in seeds] + ["paper ULOC"])
     rows = [[q] + [rob.seed(s, f"test/rmse/{q}") for s in seeds] + [alone.seed(s, f"test/rmse/{q}") for s in seeds]
             + [on.seed(s, f"test/rmse/{q}") for s in seeds] + [f"{PAPER_MCD['ULOC'][q]:.2f}"] for q in MCD]
     return table(head, rows)
