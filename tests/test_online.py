@@ -221,8 +221,7 @@ def test_the_online_map_start_moves_a_start_off_the_map_onto_it():
     err, moved = run(replace(cfg, online_map_start=30.0), GroundMap(truth[:, 0] + np.array([0.0, -60, 0])))
     assert moved == 0  # a map through the mirror: the track there is on it
     two = ranges.copy()
-    two[:200, :, 3:] = 0.0  # anchors 0-2 only while parked: never three anchors that decide
-    two[:200, :, 2] = 0.0
+    two[:200, :, 2:] = 0.0  # anchors 0 and 1 only while parked: never three anchors that decide
     _, moved = run(replace(cfg, online_map_start=30.0), on_map, two)
     assert moved == 0
     with pytest.raises(ValueError, match="online_map_start"):

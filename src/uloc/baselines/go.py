@@ -60,10 +60,10 @@ class GOConfig:
     online_speed_prior: str = _DEFAULTS["online_speed_prior"]
     online_keep: int = _DEFAULTS["online_keep"]
     # online: over a track's first online_map_start s (None: off), once a second, a track that
-    # lies more than map_start m from every training position has its last online_map_start_rows
-    # rows solved again as a batch window, and from multilateration without each anchor (the
-    # batch map start's alternatives); an on-map solution that explains them at least as well
-    # starts a new track there
+    # lies more than map_start m from every training position, with >= 3 anchors heard, has its
+    # last online_map_start_rows rows solved again as a batch window from the track, from
+    # multilateration and from multilateration without each anchor (the batch map start's
+    # alternatives); an on-map solution that explains them at least as well starts a new track
     online_map_start: float | None = _DEFAULTS["online_map_start"]
     online_map_start_rows: int = _DEFAULTS["online_map_start_rows"]
     # online: the learner's estimate at every row, or only at the rows where its prior acts
