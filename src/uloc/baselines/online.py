@@ -60,7 +60,7 @@ from collections import deque
 
 import numpy as np
 
-from uloc.baselines.estimate import start as multilateration_start
+from uloc.baselines.estimate import Starts
 from uloc.baselines.factors import range_residuals
 from uloc.baselines.geometry import multilaterate
 from uloc.baselines.go import GOProblem, map_start_solution
@@ -372,7 +372,7 @@ class OnlineGO:
             if biased and teach.any():  # the estimates the next rows' other ranges are corrected by
                 self._bias_now = self.anchor_bias()
         self._held = self._held + 1 if most >= 3 else 0
-        if cfg.online_map_start is not None:
+        if cfg.online_map_start is not None and (self._track_t0 is None or t - self._track_t0 <= cfg.online_map_start):
             self._rows.append((t, ranges.copy(), np.array(rel, float), learned if prior_acts else np.full((n, 3), np.nan)))
             est = self._map_start(t, est)
         self._history.append((row, t, est))
@@ -407,13 +407,10 @@ class OnlineGO:
         batch = dataclasses.replace(cfg, mode="batch")
         window = problem.window(0, len(ts), batch, self.dt_typical)
         track = np.stack([h[2] for h in list(self._history)[-(len(ts) - 1):]] + [est])
-        first = multilateration_start(problem, batch)
-        alternatives = [track, first]  # the track re-solved as a batch window, multilateration, and
-        for a in np.flatnonzero((rs > 0).any(axis=(0, 1))):  # multilateration without each anchor
-            without = rs.copy()
-            without[..., a] = 0.0
-            alt = multilateration_start(problem, batch, without)
-            if not any(np.array_equal(alt, b) for b in alternatives[1:]):  # (an anchor these rows never hear)
+        starts = Starts(problem, batch)  # the batch map start's: multilateration, and without each anchor
+        alternatives = [track, starts.first]  # and the track, re-solved as a batch window
+        for alt in starts.alternatives(0, len(ts)):
+            if not any(np.array_equal(alt, b) for b in alternatives[1:]):  # (an anchor whose ranges change no fix)
                 alternatives.append(alt)
         Y = map_start_solution(track, window, None, alternatives, batch, ())
         if Y is track:
