@@ -192,7 +192,8 @@ def test_the_online_map_start_moves_a_start_off_the_map_onto_it():
     the track starts at the mirror, and the gate then holds it there. ``go.online_map_start``
     re-solves its last rows from multilateration without each anchor and moves it onto the map
     (the path), within seconds; off, it stays off until the vehicle drives. With a map through
-    the mirror instead, nothing moves; with fewer than three anchors heard, it does not act."""
+    the mirror instead, nothing moves; with fewer than three anchors heard, it does not act; with
+    no map at all it is refused."""
     from uloc.baselines.go import GroundMap
 
     anchors = np.array([[0.0, 0, 5], [100, 0, 5], [50, 100, 5], [0, 100, 8], [100, 100, -3], [-50, 50, 2]])
@@ -226,3 +227,5 @@ def test_the_online_map_start_moves_a_start_off_the_map_onto_it():
     assert moved == 0
     with pytest.raises(ValueError, match="online_map_start"):
         replace(cfg, online_map_start=30.0, map_start=None).check()
+    with pytest.raises(ValueError, match="online_map_start needs the training positions"):
+        run(replace(cfg, online_map_start=30.0), None)  # no map: refused, not silently off

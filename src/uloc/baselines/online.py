@@ -104,6 +104,8 @@ class OnlineGO:
                  place=None):
         if gtsam is None:
             raise ImportError("go.mode=online needs the gtsam package (pip install gtsam)")
+        if cfg.online_map_start is not None and ground is None:  # as the batch map start
+            raise ValueError("go.online_map_start needs the training positions (ground map)")
         self.cfg, self.n = cfg, n_tags
         self.anchors = np.asarray(anchors, float)
         A = len(self.anchors)
@@ -392,7 +394,7 @@ class OnlineGO:
         cfg = self.cfg
         if self._track_t0 is None:
             self._track_t0 = t
-        if (self.ground is None or t - self._track_t0 > cfg.online_map_start or t - self._map_checked < 1.0
+        if (t - self._track_t0 > cfg.online_map_start or t - self._map_checked < 1.0
                 or len(self._rows) < 3 or len(self._track) < len(self._rows)):
             return est
         self._map_checked = t
