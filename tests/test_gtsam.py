@@ -44,3 +44,29 @@ def test_gtsam_back_end_refuses_what_it_cannot_do():
                        priors=[(ConstantPosition, {})])
     with pytest.raises(OptionError, match=r"go.backend=ceres: choose scipy or gtsam"):
         graph_optimize(t, ranges, anchors, init, cfg=GOConfig.plain(backend="ceres"))
+
+
+def test_a_round_that_would_repeat_the_last_one_is_skipped_exactly(monkeypatch):
+    """A round whose kind (robust or gated) and start equal the last one's, which left its start
+    as it was, is skipped: the estimates are bit-identical to solving every round, in fewer
+    solves (the height prior's rounds and the gate's, each solved to the solver's last digit
+    here, as the real drives' converge: docs/experiments.md)."""
+    _, anchors, t, pos, ranges = simulate(rows=120, seed=2, nlos=0.1)
+    init = np.stack([multilaterate(ranges[:, k], anchors)[0] for k in range(2)], 1)
+    cfg = GOConfig.plain(backend="gtsam", sigma_speed=0.5, outlier_gate=10.0, sigma_height=0.5, irls_iters=6,
+                         gate_iters=3, window=120, gtsam_tol=1e-14, max_nfev=200)
+    ground = GroundMap(pos.reshape(-1, 3))
+    solves = []
+    real = gtsam_backend.gtsam.LevenbergMarquardtOptimizer
+
+    def counted(*args):
+        solves.append(1)
+        return real(*args)
+
+    monkeypatch.setattr(gtsam_backend.gtsam, "LevenbergMarquardtOptimizer", counted)
+    skipping = graph_optimize(t, ranges, anchors, init, cfg=cfg, ground=ground)
+    n_skipping, solves[:] = len(solves), []
+    monkeypatch.setattr(gtsam_backend, "unchanged", lambda start, values: False)
+    every = graph_optimize(t, ranges, anchors, init, cfg=cfg, ground=ground)
+    assert len(solves) == 9 and n_skipping < 9
+    np.testing.assert_array_equal(skipping, every)

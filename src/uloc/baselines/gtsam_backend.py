@@ -240,6 +240,12 @@ class _Graph:
         return points[len(points) - self.T * self.n:].reshape(self.T, self.n, 3)
 
 
+def unchanged(start: gtsam.Values, values: gtsam.Values) -> bool:
+    """Whether a solve returned its start bit for bit (``Values.equals`` with a zero tolerance
+    is false even then)."""
+    return not np.any(start.localCoordinates(values).vector())
+
+
 def solve_window(window, x0: np.ndarray, cfg, priors=()) -> np.ndarray:
     """One window's tag positions (T, tags, 3) from the start ``x0``, on GTSAM (see the module
     doc); the counterpart of :func:`uloc.baselines.go.solve_window`."""
@@ -257,14 +263,23 @@ def solve_window(window, x0: np.ndarray, cfg, priors=()) -> np.ndarray:
     gate_rounds = 0 if cfg.outlier_gate is None else cfg.gate_iters
     P = np.asarray(x0, float).reshape(window.T, window.n_tags, 3)
     values = graph.values(P)
+    still = None  # the kind of the last round (gated or not) if its solver left its start as it was
     for i in range(rounds + gate_rounds):
+        gate = i >= rounds
+        if still == gate:
+            # a round's graph is a function of its kind and its start (the map values, the gate's
+            # choice at P): this one would be the last one's again, from the same start, which its
+            # solver already left unchanged, so the result is exactly the start (docs/experiments.md)
+            continue
         if i and not np.array_equal(apart(P, cfg.lever), P):  # a round's solution starts the next
             values = graph.values(P)
-        round_graph = graph.round_graph(P, gate=i >= rounds)
+        round_graph = graph.round_graph(P, gate=gate)
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(cfg.max_nfev)
         params.setRelativeErrorTol(cfg.gtsam_tol)
         params.setAbsoluteErrorTol(1e-10)
+        start = values
         values = gtsam.LevenbergMarquardtOptimizer(round_graph, values, params).optimize()
+        still = gate if unchanged(start, values) else None
         P = graph.positions(values)
     return P
