@@ -1,7 +1,8 @@
 """The best recipe's geometric stage, scipy against GTSAM side by side, and the online per-row cost.
 
     ULOC_DATA_DIR=../shared/data python benchmarks/recipe_speed.py --learned <predictions.csv>
-        --ckpt <learner.ckpt> [--json] [--skip-scipy] [--screen] [--online-only] [--rows 2000] [--n-jobs 2]
+        --ckpt <learner.ckpt> [--json] [--skip-scipy] [--screen] [--ceres] [--online-only | --skip-online]
+        [--rows 2000] [--n-jobs 2]
 
 * offline: GO of ``recipe=mcd_best`` (power and place range models, motion priors per second,
   stitched windows, the learned prior from ``--learned``, a learner run's predictions.csv on the
@@ -10,6 +11,8 @@
   in ``--n-jobs`` processes (default 2: the four sequences over two cores); the stage's seconds
   (fitting the range models included) and per-sequence RMSE of each;
 * with ``--screen``, also GTSAM with ``go.map_start_screen=true`` (``offline_s_gtsam_screen``);
+  with ``--ceres``, also GTSAM with ``go.gtsam_damping=ceres`` (``offline_s_gtsam_ceres``, and
+  ``offline_s_gtsam_screen_ceres`` with both flags);
 * online: the localizer of ``recipe=mcd_best_online`` (:mod:`uloc.tasks.localizer`: the learner
   from ``--ckpt`` and GO online, as ``predict recipe=mcd_best_online --stream`` runs it) over the
   first ``--rows`` rows of ntu_day_02 on one thread: the per-row latency (median, p99), the
@@ -38,18 +41,20 @@ import numpy as np
 
 
 def _geometry(name: str, learned: str | None, out: Path, n_jobs: int) -> tuple[float, dict]:
-    """The offline stage as ``name``: gtsam, scipy, or gtsam_screen (GTSAM with
-    ``go.map_start_screen=true``)."""
+    """The offline stage as ``name``: scipy, or gtsam with the suffixes ``_screen``
+    (``go.map_start_screen=true``) and ``_ceres`` (``go.gtsam_damping=ceres``)."""
     from hydra import compose, initialize_config_module
 
     from uloc.tasks.baseline import baseline
 
-    backend = name.removesuffix("_screen")
+    backend = name.split("_")[0]
     overrides = ["data=mcd", "method=go", "ranging.model=power", "ranging.place_cell=10", "go.motion_dt=time",
                  "go.sigma_stitch=0.1", f"go.backend={backend}", f"n_jobs={n_jobs}", "logger=none",
                  f"paths.output_dir={out / name}"]
-    if name.endswith("_screen"):
+    if "_screen" in name:
         overrides.append("go.map_start_screen=true")
+    if "_ceres" in name:
+        overrides.append("go.gtsam_damping=ceres")
     if learned:
         overrides.append(f"learned={learned}")
     with initialize_config_module(config_module="uloc.configs", version_base="1.3"):
@@ -131,13 +136,18 @@ def main(argv=None) -> int:
     ap.add_argument("--online-only", action="store_true", help="only the online per-row latency")
     ap.add_argument("--screen", action="store_true",
                     help="also GTSAM with the map start's alternatives screened (go.map_start_screen=true)")
+    ap.add_argument("--ceres", action="store_true",
+                    help="also GTSAM with its Ceres-style damping (go.gtsam_damping=ceres)")
+    ap.add_argument("--skip-online", action="store_true", help="only the offline stages (no --ckpt needed)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     # checked before the offline stages (minutes), not after them
     for flag, path in (("--ckpt", args.ckpt), ("--learned", args.learned)):
         if path is not None and not Path(path).is_file():
             ap.error(f"{flag} {path}: file not found")
-    if args.ckpt is None:
+    if args.online_only and args.skip_online:
+        ap.error("--online-only and --skip-online exclude each other")
+    if args.ckpt is None and not args.skip_online:
         ap.error("--ckpt <the learner's checkpoint> is needed for the online latency (learner included)")
     os.environ.setdefault("ULOC_NUM_THREADS", "1")
     out = Path("/tmp/uloc-recipe-speed")
@@ -145,12 +155,15 @@ def main(argv=None) -> int:
     import contextlib
 
     with contextlib.redirect_stdout(sys.stderr):  # the tasks' own tables: stdout keeps the result alone
-        stages = ("gtsam", *(("gtsam_screen",) if args.screen else ()), *(() if args.skip_scipy else ("scipy",)))
+        gtsam = ["gtsam", *(["gtsam_screen"] if args.screen else [])]
+        gtsam += [f"{g}_ceres" for g in gtsam] if args.ceres else []
+        stages = (*gtsam, *(() if args.skip_scipy else ("scipy",)))
         for name in () if args.online_only else stages:
             seconds, rmse = _geometry(name, args.learned, out, args.n_jobs)
             result[f"offline_s_{name}"] = round(seconds, 1)
             result[f"rmse_{name}"] = rmse
-        result.update(_online(args.rows, args.ckpt))
+        if not args.skip_online:
+            result.update(_online(args.rows, args.ckpt))
     emit(result, args.json)
     return 0
 

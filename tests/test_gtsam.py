@@ -28,11 +28,13 @@ def test_the_two_back_ends_give_the_same_estimates_within_a_centimetre():
     kw = dict(sigma_speed=0.5, outlier_gate=10.0, motion_dt="time", sigma_height=0.5, sigma_learned=0.2,
               learned_max_anchors=2, window=120, overlap=30, sigma_stitch=0.1, irls_iters=6, max_nfev=60)
     forms = {"scipy": dict(backend="scipy"), "gtsam": dict(backend="gtsam"),  # the ranges to fixed anchors
-             "gtsam anchor keys": dict(backend="gtsam", gtsam_ranges="anchor_keys")}
+             "gtsam anchor keys": dict(backend="gtsam", gtsam_ranges="anchor_keys"),
+             "gtsam ceres": dict(backend="gtsam", gtsam_damping="ceres")}  # GTSAM's Ceres-style damping
     out = {name: graph_optimize(t, few, anchors, init, cfg=GOConfig.plain(**form, **kw), ground=ground, learned=learned)
            for name, form in forms.items()}
     assert np.abs(out["scipy"] - out["gtsam"]).max() < 0.01
     assert np.abs(out["scipy"] - out["gtsam anchor keys"]).max() < 0.01
+    assert np.abs(out["scipy"] - out["gtsam ceres"]).max() < 0.01
     assert rmse_mid(out["gtsam"], pos) < 0.6
 
 
@@ -44,6 +46,8 @@ def test_gtsam_back_end_refuses_what_it_cannot_do():
                        priors=[(ConstantPosition, {})])
     with pytest.raises(OptionError, match=r"go.backend=ceres: choose scipy or gtsam"):
         graph_optimize(t, ranges, anchors, init, cfg=GOConfig.plain(backend="ceres"))
+    with pytest.raises(OptionError, match=r"go.gtsam_damping=dogleg: choose gtsam or ceres"):
+        graph_optimize(t, ranges, anchors, init, cfg=GOConfig.plain(backend="gtsam", gtsam_damping="dogleg"))
 
 
 def test_a_round_that_would_repeat_the_last_one_is_skipped_exactly(monkeypatch):

@@ -85,6 +85,7 @@ class GOConfig:
     online_relinearize_skip: int = _DEFAULTS["online_relinearize_skip"]
     # GTSAM's stopping rule per round: the relative cost decrease below which it stops
     gtsam_tol: float = _DEFAULTS["gtsam_tol"]
+    gtsam_damping: str = _DEFAULTS["gtsam_damping"]  # gtsam | ceres: the batch solver's damping
     sigma_range: float = _DEFAULTS["sigma_range"]  # m
     sigma_acc: float = _DEFAULTS["sigma_acc"]  # m/s^2, constant-velocity prior
     lever: float | None = _DEFAULTS["lever"]  # m between the tags; None: no lever factor
@@ -251,6 +252,8 @@ class GOConfig:
             bad("gtsam_ranges", "choose anchor_keys or fixed")
         count("online_relinearize_skip", 1, "a number of updates >= 1")
         real("gtsam_tol", what="a fraction > 0")
+        if self.gtsam_damping not in ("gtsam", "ceres"):
+            bad("gtsam_damping", "choose gtsam or ceres")
         if self.loss not in LOSSES:
             bad("loss", f"choose {', '.join(LOSSES)}")
         count("irls_iters", 1, "a number of rounds >= 1")

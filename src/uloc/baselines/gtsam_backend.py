@@ -274,7 +274,8 @@ def solve_window(window, x0: np.ndarray, cfg, priors=()) -> np.ndarray:
         if i and not np.array_equal(apart(P, cfg.lever), P):  # a round's solution starts the next
             values = graph.values(P)
         round_graph = graph.round_graph(P, gate=gate)
-        params = gtsam.LevenbergMarquardtParams()
+        params = (gtsam.LevenbergMarquardtParams.CeresDefaults() if cfg.gtsam_damping == "ceres"
+                  else gtsam.LevenbergMarquardtParams())
         params.setMaxIterations(cfg.max_nfev)
         params.setRelativeErrorTol(cfg.gtsam_tol)
         params.setAbsoluteErrorTol(1e-10)

@@ -60,6 +60,9 @@ go:
                       # the spatial hold-out (docs/experiments.md) (online)
   gtsam_tol: 1.0e-5   # GTSAM's solver stops a round when the cost falls by less than this fraction; 1e-5 chosen
                       # on the spatial hold-out over 1e-8 (the same RMSE, fewer iterations; docs/experiments.md) (gtsam)
+  gtsam_damping: gtsam  # gtsam | ceres: the batch solver's Levenberg-Marquardt damping, GTSAM's defaults (lambda
+                      # from 1e-5, x10 per rejected step) or its Ceres-style ones (CeresDefaults: the Hessian's
+                      # diagonal, lambda adapted to the step's gain); the iterations, tolerance and cap as above (gtsam)
   sigma_range: 0.3    # m
   sigma_acc: 2.0      # m/s^2 (constant-velocity prior)
   lever: 0.80         # m between the tags (null: no lever factor)
