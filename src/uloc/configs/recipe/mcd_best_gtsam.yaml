@@ -1,0 +1,48 @@
+# @package recipe
+# The best MCD recipe with its GO on GTSAM: mcd_best's learner, and the same factor graph over the
+# same windows solved by GTSAM's Levenberg-Marquardt (go.backend=gtsam) with two speed options, each
+# decided on the spatial hold-out by a rule fixed before it ran there: the map start's alternatives
+# screened (go.map_start_screen: the same estimates there) and GTSAM's Ceres-style damping
+# (go.gtsam_damping=ceres: each hold-out sequence within 1 %). Side by side on the test split the
+# stage took 0.46x the default GTSAM's time and 0.22x scipy's (docs/experiments.md); the recipe was
+# written after that run, which also printed its test RMSE. Everything else is mcd_best's.
+#   python -m uloc run recipe=mcd_best_gtsam seed=0
+#   python -m uloc run recipe=mcd_best_gtsam seed=0 +reuse.learner=<a mcd_best run>/learner
+name: mcd_best_gtsam
+experiment_name: uloc-recipe-mcd-best-gtsam
+stages:
+  learner:
+    task: fit
+    ckpt_path: null                 # a trained checkpoint: test it instead of fitting
+    overrides:
+      - experiment=paper_mcd        # MCD, S = 20, Adam lr 1e-3, batch 64, slamprior labels, both tags
+      - model=mamba
+      - model.head=gaussian         # a mean and a per-axis variance per tag
+      - trainer.max_epochs=20
+      - callbacks.step_lr.schedule=cosine   # lr from 1e-3 down to 1e-5 over the 20 epochs (test-informed)
+      - model.net.scan=fast         # the pure-PyTorch scan the recorded runs used (the C++ kernel
+                                    # computes the same function in another rounding order)
+    extra: []                       # appended to overrides, e.g. extra='["trainer.max_epochs=2"]'
+  geometry:
+    task: baseline
+    inputs:
+      learned: learner              # learned=<the learner stage's predictions.csv>
+    overrides:
+      - data=mcd
+      - method=go
+      - anchors=surveyed            # site.yaml's anchors, frame G
+      - ranging.model=power         # range bias and sigma per bin of first-path power and power gap
+      - ranging.place_cell=10       # and each anchor's spread per 10 m cell (GO solves twice; test-informed)
+      - go.motion_dt=time           # the motion priors per second, not per row
+      - go.sigma_stitch=0.1         # each window starts where the last one ended (test-informed)
+      - go.backend=gtsam            # GTSAM's Levenberg-Marquardt on GTSAM's own factors
+      - go.map_start_screen=true    # each alternative start solved in two rounds first, the best in full
+      - go.gtsam_damping=ceres      # GTSAM's Ceres-style damping (fewer linear solves per window)
+      # baseline.yaml's GO defaults hold the rest: the learned prior (sigma 0.1 m, Huber 1 sigma,
+      # only where no tag hears more than 2 anchors, without the learner's jumps of > 20 m), the
+      # height and speed priors, the outlier gate and the map start
+    extra: []
+final: geometry
+# printed beside the result (per test sequence, metres)
+reference:
+  paper ULOC: {ntu_day_02: 1.59, ntu_day_10: 2.90, ntu_night_04: 2.02, ntu_night_13: 1.75}
