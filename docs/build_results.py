@@ -56,6 +56,12 @@ GROUPS = {
     "run_best": (["results/2026-12-20/mcd_best_seed*.json", "results/2026-12-21/mcd_best_seed*.json"], None),
     "run_go": (["results/2026-12-20/recipe_go_seed*.json"], None),
     "run_online": (["results/2026-12-21/mcd_best_online_seed[0-9].json"], None),
+    # recipe=mcd_best on the learners of run_online's files: seeds 2-4 as run, seeds 0 and 1 with
+    # the learners fitted again for the online recipe (+reuse.learner; theirs of run_best are gone)
+    "run_best_paired": (["results/2026-12-21/mcd_best_seed[0-9].json", "results/2026-12-21/mcd_best_refit_seed*.json"],
+                        {"mcd_best_paired": ["mcd_best", "mcd_best_refit"]}),
+    # recipe=mcd_best_gtsam (the batch recipe's GO on GTSAM) on the same learners as run_best_paired
+    "run_gtsam": (["results/2026-12-21/mcd_best_gtsam_seed*.json"], None),
     # recipe=mcd_best_online before the online map start (its learners, seeds 0 and 1, are gone)
     "run_online_before": (["results/2026-12-21/mcd_best_online_fixed_seed*.json"], None),
     "cv_go": (["results/2026-12-21/cv_go_seed*.json"], None),
@@ -232,8 +238,8 @@ def mcd_run_seeds() -> str:
 
 def mcd_online() -> str:
     """recipe=mcd_best_online over its seeds (paper metric, each seed's value, frame G) beside
-    recipe=mcd_best's same seeds, the worst seed's online/batch ratio, and the paper's ULOC."""
-    on, run = group("run_online"), group("run_best")
+    recipe=mcd_best on the same learners, the worst seed's online/batch ratio, and the paper's ULOC."""
+    on, run = group("run_online"), group("run_best_paired")
     seeds = [s for s in on.seeds if s in run.per_seed]
     label = _seeds_text(seeds)
     head = ["sequence", f"online, {label}", "per seed", "online frame G", f"batch (`mcd_best`), {label}",
@@ -246,6 +252,25 @@ def mcd_online() -> str:
                      _over(run, seeds, key), f"{worst:.2f}×", f"{PAPER_MCD['ULOC'][seq]:.2f}"])
     rows.append(["uncovered day_10 / night_04 (mean)", _uncovered_over(on, seeds), "–", "–",
                  _uncovered_over(run, seeds), "–", "–"])
+    return table(head, rows)
+
+
+def mcd_gtsam() -> str:
+    """recipe=mcd_best_gtsam over its seeds beside recipe=mcd_best (scipy) on the same learners:
+    the mean, each seed's value, and the worst seed's GTSAM/scipy ratio."""
+    gt, run = group("run_gtsam"), group("run_best_paired")
+    seeds = [s for s in gt.seeds if s in run.per_seed]
+    label = _seeds_text(seeds)
+    head = ["sequence", f"GTSAM (`mcd_best_gtsam`), {label}", "per seed", f"scipy (`mcd_best`), {label}",
+            "per seed", "GTSAM ÷ scipy, worst seed", "paper ULOC"]
+    rows = []
+    for seq in MCD:
+        key = f"test/rmse/{seq}"
+        worst = max(gt.per_seed[s][key] / run.per_seed[s][key] for s in seeds)
+        rows.append([seq, _over(gt, seeds, key), _per_seed(gt, seeds, key), _over(run, seeds, key),
+                     _per_seed(run, seeds, key), f"{worst:.2f}×", f"{PAPER_MCD['ULOC'][seq]:.2f}"])
+    rows.append(["frame G, overall", _over(gt, seeds, "test/rmse_G"), _per_seed(gt, seeds, "test/rmse_G"),
+                 _over(run, seeds, "test/rmse_G"), _per_seed(run, seeds, "test/rmse_G"), "–", "–"])
     return table(head, rows)
 
 
@@ -430,7 +455,8 @@ BLOCKS = {
                   "mcd-best-range": mcd_best_range, "ronet-headline": ronet_headline, "mcd-online": mcd_online,
                   "mcd-cv": mcd_cv},
     "docs/results.md": {"mcd-main": mcd_main, "mcd-best-seeds": mcd_best_seeds, "mcd-run": mcd_run_seeds,
-                        "mcd-steps": mcd_steps, "mcd-online": mcd_online, "mcd-calibrated": mcd_calibrated,
+                        "mcd-steps": mcd_steps, "mcd-online": mcd_online, "mcd-gtsam": mcd_gtsam,
+                        "mcd-calibrated": mcd_calibrated,
                         "mcd-robustness": mcd_robustness, "mcd-robust-online": mcd_robust_online,
                         "mcd-robustness-faults": mcd_robustness_faults,
                         "ronet": ronet},

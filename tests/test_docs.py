@@ -76,7 +76,8 @@ def test_relative_links_resolve_and_every_docs_page_is_linked():
 
 
 #: the result-file groups of build_results.py whose numbers come from one recipe run as committed
-RECIPE_GROUPS = ("run_best", "run_online", "run_best_paired", "run_go", "cv_go", "calibrated", "run_robust")
+RECIPE_GROUPS = ("run_best", "run_online", "run_best_paired", "run_gtsam", "run_go", "cv_go", "calibrated",
+                 "run_robust")
 
 
 def test_recipe_results_come_from_the_committed_recipes(build_results):
