@@ -5,7 +5,9 @@
 # screened (go.map_start_screen: the same estimates there) and GTSAM's Ceres-style damping
 # (go.gtsam_damping=ceres: each hold-out sequence within 1 %). Side by side on the test split the
 # stage took 0.46x the default GTSAM's time and 0.22x scipy's (docs/experiments.md); the recipe was
-# written after that run, which also printed its test RMSE. Everything else is mcd_best's.
+# written after that run, which also printed its test RMSE. Over seeds 0-4 it is worse than scipy
+# on ntu_night_04 (1.50 against 1.36 m; on seed 3 the damping, not the screen: docs/experiments.md)
+# and better on ntu_day_10 and ntu_night_13 (docs/results.md). Everything else is mcd_best's.
 #   python -m uloc run recipe=mcd_best_gtsam seed=0
 #   python -m uloc run recipe=mcd_best_gtsam seed=0 +reuse.learner=<a mcd_best run>/learner
 name: mcd_best_gtsam
