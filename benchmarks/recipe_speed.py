@@ -1,8 +1,8 @@
 """The best recipe's geometric stage, scipy against GTSAM side by side, and the online per-row cost.
 
     ULOC_DATA_DIR=../shared/data python benchmarks/recipe_speed.py --learned <predictions.csv>
-        --ckpt <learner.ckpt> [--json] [--skip-scipy] [--screen] [--ceres] [--online-only | --skip-online]
-        [--rows 2000] [--n-jobs 2]
+        --ckpt <learner.ckpt> [--json] [--skip-scipy] [--screen] [--ceres] [--recipe <name> ...]
+        [--online-only | --skip-online] [--rows 2000] [--n-jobs 2]
 
 * offline: GO of ``recipe=mcd_best`` (power and place range models, motion priors per second,
   stitched windows, the learned prior from ``--learned``, a learner run's predictions.csv on the
@@ -12,7 +12,9 @@
   (fitting the range models included) and per-sequence RMSE of each;
 * with ``--screen``, also GTSAM with ``go.map_start_screen=true`` (``offline_s_gtsam_screen``);
   with ``--ceres``, also GTSAM with ``go.gtsam_damping=ceres`` (``offline_s_gtsam_ceres``, and
-  ``offline_s_gtsam_screen_ceres`` with both flags);
+  ``offline_s_gtsam_screen_ceres`` with both flags); with ``--recipe <name>`` (repeatable), also
+  the geometry stage of that packaged recipe as its config has it (``offline_s_<name>``, e.g.
+  ``--recipe mcd_best_gtsam``), with the same learned prior;
 * online: the localizer of ``recipe=mcd_best_online`` (:mod:`uloc.tasks.localizer`: the learner
   from ``--ckpt`` and GO online, as ``predict recipe=mcd_best_online --stream`` runs it) over the
   first ``--rows`` rows of ntu_day_02 on one thread: the per-row latency (median, p99), the
@@ -40,21 +42,41 @@ from pathlib import Path
 import numpy as np
 
 
+def recipe_geometry(name: str) -> list[str]:
+    """The geometry stage's overrides of the packaged recipe ``name`` (its ``overrides`` and
+    ``extra``)."""
+    from importlib import resources
+
+    from omegaconf import OmegaConf
+
+    path = resources.files("uloc") / "configs" / "recipe" / f"{name}.yaml"
+    if not path.is_file():
+        raise SystemExit(f"--recipe {name}: no packaged recipe {path}")
+    stage = OmegaConf.create(path.read_text()).stages.get("geometry")
+    if stage is None or stage.task != "baseline":
+        raise SystemExit(f"--recipe {name}: {path} has no geometry stage (task baseline)")
+    return [str(o) for o in [*stage.overrides, *(stage.get("extra") or [])]]
+
+
 def _geometry(name: str, learned: str | None, out: Path, n_jobs: int) -> tuple[float, dict]:
     """The offline stage as ``name``: scipy, or gtsam with the suffixes ``_screen``
-    (``go.map_start_screen=true``) and ``_ceres`` (``go.gtsam_damping=ceres``)."""
+    (``go.map_start_screen=true``) and ``_ceres`` (``go.gtsam_damping=ceres``), or ``recipe:<name>``
+    (that recipe's geometry stage)."""
     from hydra import compose, initialize_config_module
 
     from uloc.tasks.baseline import baseline
 
-    backend = name.split("_")[0]
-    overrides = ["data=mcd", "method=go", "ranging.model=power", "ranging.place_cell=10", "go.motion_dt=time",
-                 "go.sigma_stitch=0.1", f"go.backend={backend}", f"n_jobs={n_jobs}", "logger=none",
-                 f"paths.output_dir={out / name}"]
-    if "_screen" in name:
-        overrides.append("go.map_start_screen=true")
-    if "_ceres" in name:
-        overrides.append("go.gtsam_damping=ceres")
+    run = [f"n_jobs={n_jobs}", "logger=none", f"paths.output_dir={out / name.replace(':', '_')}"]
+    if name.startswith("recipe:"):
+        overrides = [*recipe_geometry(name.split(":", 1)[1]), *run]
+    else:
+        backend = name.split("_")[0]
+        overrides = ["data=mcd", "method=go", "ranging.model=power", "ranging.place_cell=10", "go.motion_dt=time",
+                     "go.sigma_stitch=0.1", f"go.backend={backend}", *run]
+        if "_screen" in name:
+            overrides.append("go.map_start_screen=true")
+        if "_ceres" in name:
+            overrides.append("go.gtsam_damping=ceres")
     if learned:
         overrides.append(f"learned={learned}")
     with initialize_config_module(config_module="uloc.configs", version_base="1.3"):
@@ -138,6 +160,8 @@ def main(argv=None) -> int:
                     help="also GTSAM with the map start's alternatives screened (go.map_start_screen=true)")
     ap.add_argument("--ceres", action="store_true",
                     help="also GTSAM with its Ceres-style damping (go.gtsam_damping=ceres)")
+    ap.add_argument("--recipe", action="append", default=[], metavar="NAME",
+                    help="also the geometry stage of this packaged recipe, e.g. mcd_best_gtsam (repeatable)")
     ap.add_argument("--skip-online", action="store_true", help="only the offline stages (no --ckpt needed)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
@@ -149,6 +173,8 @@ def main(argv=None) -> int:
         ap.error("--online-only and --skip-online exclude each other")
     if args.ckpt is None and not args.skip_online:
         ap.error("--ckpt <the learner's checkpoint> is needed for the online latency (learner included)")
+    for name in args.recipe:
+        recipe_geometry(name)  # a wrong name stops here, not after minutes of the other stages
     os.environ.setdefault("ULOC_NUM_THREADS", "1")
     out = Path("/tmp/uloc-recipe-speed")
     result = {"machine": machine(), "learned_prior": bool(args.learned)}
@@ -157,11 +183,12 @@ def main(argv=None) -> int:
     with contextlib.redirect_stdout(sys.stderr):  # the tasks' own tables: stdout keeps the result alone
         gtsam = ["gtsam", *(["gtsam_screen"] if args.screen else [])]
         gtsam += [f"{g}_ceres" for g in gtsam] if args.ceres else []
-        stages = (*gtsam, *(() if args.skip_scipy else ("scipy",)))
+        stages = (*gtsam, *(f"recipe:{r}" for r in args.recipe), *(() if args.skip_scipy else ("scipy",)))
         for name in () if args.online_only else stages:
             seconds, rmse = _geometry(name, args.learned, out, args.n_jobs)
-            result[f"offline_s_{name}"] = round(seconds, 1)
-            result[f"rmse_{name}"] = rmse
+            label = name.split(":", 1)[-1]
+            result[f"offline_s_{label}"] = round(seconds, 1)
+            result[f"rmse_{label}"] = rmse
         if not args.skip_online:
             result.update(_online(args.rows, args.ckpt))
     emit(result, args.json)

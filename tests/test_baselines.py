@@ -30,6 +30,7 @@ from uloc.baselines.go import (
 )
 from uloc.baselines.ranging import fit_place_model, fit_range_model
 from uloc.data.sim import SimConfig, sim_anchors, sim_sequence
+from uloc.errors import OptionError
 
 
 def simulate(nlos=0.0, rows=800, seed=0):
@@ -514,6 +515,47 @@ def test_place_model_tells_a_multipath_anchor_from_a_true_one_where_the_tag_is()
     assert none.cells() == 0 and np.isnan(none.relative_sigma(at, heard)).all()
     with pytest.raises(ValueError, match="place cell"):
         fit_place_model(pos, ranges, power, anchors, model, cell=0.0)
+
+
+def test_the_place_pass_starts_from_multilateration_or_from_the_first_solution(monkeypatch):
+    """With a place model GO solves twice; go.place_start says where the second pass starts:
+    "first" from the first pass's start (multilateration) again, map start included, "previous"
+    from the first pass's solution without a second map start, with the place sigmas in both (the
+    solver spied on; a stub place model doubles every heard range's sigma). The two second passes
+    are as accurate on clean ranges (RMSE within 1 cm); a wrong value is a one-line error."""
+    from uloc.baselines import estimate as est
+
+    class Place:
+        def relative_sigma(self, X, ranges):
+            return np.where(ranges > 0, 2.0, np.nan)
+
+    calls = []
+    real_solve = est.solve
+
+    def spy(problem, init, cfg, progress, alternatives):
+        X = real_solve(problem, init, cfg, progress, alternatives)
+        calls.append((init.copy(), problem.rel_sigma.copy(), alternatives, X))
+        return X
+
+    monkeypatch.setattr(est, "solve", spy)
+    _, anchors, t, pos, ranges = simulate(rows=300, seed=1)
+    out = {}
+    for where in ("first", "previous"):
+        calls.clear()
+        ground = GroundMap(pos.reshape(-1, 3))  # for the map start (never acting here: on the map)
+        cfg = GOConfig.plain(place_start=where, outlier_gate=10.0, map_start=20.0)
+        problem = GOProblem(t, ranges, anchors, rel_sigma=np.ones_like(ranges), ground=ground)
+        X, counts = est._solve(est.Job("go", problem, cfg, where, place=Place()), bar=False)
+        (init1, _, alt1, X1), (init2, rel2, alt2, X2) = calls
+        np.testing.assert_array_equal(X, X2)
+        np.testing.assert_array_equal(init2, init1 if where == "first" else X1)
+        assert alt1 is not None and (alt2 is None) == (where == "previous")  # the map start once
+        assert (rel2[ranges > 0] == 2.0).all() and counts == (int((ranges > 0).sum()),) * 2
+        out[where] = X
+    err = {where: rmse_mid(X, pos) for where, X in out.items()}
+    assert err["first"] < 0.3 and abs(err["previous"] - err["first"]) < 0.01, err
+    with pytest.raises(OptionError, match="go.place_start=last: choose first or previous"):
+        GOConfig.plain(place_start="last").check()
 
 
 def test_multilateration_few_anchor_rule():

@@ -96,17 +96,21 @@ def _solve(job: Job, bar: bool = True) -> tuple[np.ndarray, tuple[int, int]]:
     starts = Starts(problem, cfg)
     alternatives = starts.alternatives if cfg.map_start is not None else None
 
-    def once(p):
-        return solve(p, starts.first, cfg, progress, alternatives)
+    def once(p, init, alternatives=alternatives):
+        return solve(p, init, cfg, progress, alternatives)
 
     try:
-        X = once(problem)
+        X = once(problem, starts.first)
         if job.place is None:
             return X, (0, 0)
         rel = job.place.relative_sigma(X, problem.ranges)  # each range's sigma from the place of X
         got = np.isfinite(rel)
         progress_bar.reset()
-        X = once(replace(problem, rel_sigma=np.where(got, rel, problem.rel_sigma)))
+        problem = replace(problem, rel_sigma=np.where(got, rel, problem.rel_sigma))
+        if cfg.place_start == "previous":  # the first pass's solution, its map start's choices made
+            X = once(problem, X, alternatives=None)
+        else:
+            X = once(problem, starts.first)
         return X, (int(got.sum()), int((problem.ranges > 0).sum()))
     finally:
         progress_bar.close()

@@ -127,6 +127,12 @@ class GOConfig:
     # one on the map with the lowest gated cost then solved in full from there (False: every
     # alternative in full)
     map_start_screen: bool = _DEFAULTS["map_start_screen"]
+    # with a place model (ranging.place_cell), where GO's second pass starts: "first", from the
+    # first pass's start (multilateration), the sequence solved again as in the first pass, map
+    # start included; "previous", from the first pass's solution, whose starts the map start has
+    # already chosen, so the second pass runs no map start and only refines it with the place
+    # sigmas (about a quarter less time on the spatial hold-out: docs/experiments.md)
+    place_start: str = _DEFAULTS["place_start"]
     # learned prior (None: off): each tag's position tied to a learned model's estimate at that
     # step (``graph_optimize(..., learned=...)``; the CLI reads a fit run's predictions.csv),
     # whitened by sigma_learned m, with a Huber loss of threshold learned_f_scale sigmas on the
@@ -271,6 +277,8 @@ class GOConfig:
         real("map_start", optional=True, what="a distance in metres > 0")
         if not isinstance(self.map_start_screen, bool):
             bad("map_start_screen", "true or false")
+        if self.place_start not in ("first", "previous"):
+            bad("place_start", "choose first or previous")
         if self.map_start is not None and self.outlier_gate is None:
             raise OptionError("go.map_start needs go.outlier_gate (its gated cost compares the starts): set a gate "
                               "or go.map_start=null")

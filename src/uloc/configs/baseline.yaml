@@ -90,6 +90,9 @@ go:
   map_near: 10.0      # m: "on the map" for map_start (the project's coverage radius)
   map_start_screen: false  # true: each alternative start solved with one robust and one gate round first,
                       # and only the best of them on the map (gated cost) solved in full (docs/experiments.md)
+  place_start: first  # with ranging.place_cell, GO's second pass starts from multilateration again, map start
+                      # included (first), or from the first pass's solution, without a second map start
+                      # (previous: less time, docs/experiments.md)
   sigma_learned: 0.1  # m: with learned=..., tie each tag's position to that run's estimate at each step;
                       # chosen on the spatial hold-out (Idea 4)
   learned_f_scale: 1.0  # Huber threshold of that prior, in sigmas; beyond sigma_learned * learned_f_scale m
