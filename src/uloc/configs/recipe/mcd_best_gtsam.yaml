@@ -1,13 +1,14 @@
 # @package recipe
 # The best MCD recipe with its GO on GTSAM: mcd_best's learner, and the same factor graph over the
-# same windows solved by GTSAM's Levenberg-Marquardt (go.backend=gtsam) with two speed options, each
-# decided on the spatial hold-out by a rule fixed before it ran there: the map start's alternatives
-# screened (go.map_start_screen: the same estimates there) and GTSAM's Ceres-style damping
-# (go.gtsam_damping=ceres: each hold-out sequence within 1 %). Side by side on the test split the
-# stage took 0.46x the default GTSAM's time and 0.22x scipy's (docs/experiments.md); the recipe was
-# written after that run, which also printed its test RMSE. Over seeds 0-4 it is worse than scipy
-# on ntu_night_04 (1.50 against 1.36 m; on seed 3 the damping, not the screen: docs/experiments.md)
-# and better on ntu_day_10 and ntu_night_13 (docs/results.md). Everything else is mcd_best's.
+# same windows solved by GTSAM's Levenberg-Marquardt (go.backend=gtsam) with three speed options,
+# each decided on the spatial hold-out by a rule fixed before it ran there (each hold-out sequence
+# within 1 %): the map start's alternatives screened (go.map_start_screen: the same estimates
+# there), GTSAM's Ceres-style damping (go.gtsam_damping=ceres) and the place pass started from the
+# first pass's solution (go.place_start=previous). The first two were timed on the test split
+# before the recipe was written (0.46x the default GTSAM stage's time, 0.22x scipy's), a run that
+# also printed their test RMSE; with them alone, over seeds 0-4, the recipe was worse than scipy on
+# ntu_night_04 (1.50 against 1.36 m; on seed 3 the damping's doing, traced on the test output:
+# docs/experiments.md). Everything else is mcd_best's.
 #   python -m uloc run recipe=mcd_best_gtsam seed=0
 #   python -m uloc run recipe=mcd_best_gtsam seed=0 +reuse.learner=<a mcd_best run>/learner
 name: mcd_best_gtsam
@@ -40,6 +41,7 @@ stages:
       - go.backend=gtsam            # GTSAM's Levenberg-Marquardt on GTSAM's own factors
       - go.map_start_screen=true    # each alternative start solved in two rounds first, the best in full
       - go.gtsam_damping=ceres      # GTSAM's Ceres-style damping (fewer linear solves per window)
+      - go.place_start=previous     # the place pass from the first pass's solution, no second map start
       # baseline.yaml's GO defaults hold the rest: the learned prior (sigma 0.1 m, Huber 1 sigma,
       # only where no tag hears more than 2 anchors, without the learner's jumps of > 20 m), the
       # height and speed priors, the outlier gate and the map start
