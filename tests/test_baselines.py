@@ -522,7 +522,8 @@ def test_the_place_pass_starts_from_multilateration_or_from_the_first_solution(m
     "first" from the first pass's start (multilateration) again, map start included, "previous"
     from the first pass's solution without a second map start, with the place sigmas in both (the
     solver spied on; a stub place model doubles every heard range's sigma). The two second passes
-    are as accurate on clean ranges (RMSE within 1 cm); a wrong value is a one-line error."""
+    are as accurate on clean ranges (RMSE within 1 cm), and so is a quick first pass
+    (go.place_first=quick: one robust and one gate round); a wrong value is a one-line error."""
     from uloc.baselines import estimate as est
 
     class Place:
@@ -556,6 +557,16 @@ def test_the_place_pass_starts_from_multilateration_or_from_the_first_solution(m
     assert err["first"] < 0.3 and abs(err["previous"] - err["first"]) < 0.01, err
     with pytest.raises(OptionError, match="go.place_start=last: choose first or previous"):
         GOConfig.plain(place_start="last").check()
+    # go.place_first=quick: the first pass in one robust and one gate round, the second in full
+    calls.clear()
+    seen = []
+    monkeypatch.setattr(est, "solve", lambda p, i, c, *a: seen.append((c.irls_iters, c.gate_iters)) or spy(p, i, c, *a))
+    cfg = GOConfig.plain(place_start="previous", place_first="quick", outlier_gate=10.0, map_start=20.0)
+    X, _ = est._solve(est.Job("go", problem, cfg, "quick", place=Place()), bar=False)
+    assert seen == [(1, 1), (cfg.irls_iters, cfg.gate_iters)] and cfg.gate_iters > 1
+    assert abs(rmse_mid(X, pos) - err["previous"]) < 0.01
+    with pytest.raises(OptionError, match="go.place_first=half: choose full or quick"):
+        GOConfig.plain(place_first="half").check()
 
 
 def test_multilateration_few_anchor_rule():

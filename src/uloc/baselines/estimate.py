@@ -23,7 +23,7 @@ import threadpoolctl
 from tqdm import tqdm
 
 from uloc.baselines.geometry import interpolate_gaps, multilaterate
-from uloc.baselines.go import GOConfig, GOProblem, solve
+from uloc.baselines.go import GOConfig, GOProblem, quick_config, solve
 
 log = logging.getLogger("uloc")
 
@@ -100,7 +100,10 @@ def _solve(job: Job, bar: bool = True) -> tuple[np.ndarray, tuple[int, int]]:
         return solve(p, init, cfg, progress, alternatives)
 
     try:
-        X = once(problem, starts.first)
+        if job.place is not None and cfg.place_first == "quick":  # only to place the ranges (see GOConfig)
+            X = solve(problem, starts.first, quick_config(cfg), progress, alternatives)
+        else:
+            X = once(problem, starts.first)
         if job.place is None:
             return X, (0, 0)
         rel = job.place.relative_sigma(X, problem.ranges)  # each range's sigma from the place of X

@@ -133,6 +133,10 @@ class GOConfig:
     # already chosen, so the second pass runs no map start and only refines it with the place
     # sigmas (about a quarter less time on the spatial hold-out: docs/experiments.md)
     place_start: str = _DEFAULTS["place_start"]
+    # ... and how its first pass solves: "full", as any GO solve; "quick", each window with one
+    # robust and one gate round (quick_config), as the first pass only places the ranges in the
+    # place model's cells (10 m) and, with place_start "previous", starts the second
+    place_first: str = _DEFAULTS["place_first"]
     # learned prior (None: off): each tag's position tied to a learned model's estimate at that
     # step (``graph_optimize(..., learned=...)``; the CLI reads a fit run's predictions.csv),
     # whitened by sigma_learned m, with a Huber loss of threshold learned_f_scale sigmas on the
@@ -279,6 +283,8 @@ class GOConfig:
             bad("map_start_screen", "true or false")
         if self.place_start not in ("first", "previous"):
             bad("place_start", "choose first or previous")
+        if self.place_first not in ("full", "quick"):
+            bad("place_first", "choose full or quick")
         if self.map_start is not None and self.outlier_gate is None:
             raise OptionError("go.map_start needs go.outlier_gate (its gated cost compares the starts): set a gate "
                               "or go.map_start=null")
@@ -484,6 +490,12 @@ def _gated_cost(X, window: GOWindow, cfg: GOConfig) -> float:
     return float(np.minimum(r**2, cfg.outlier_gate**2).sum())
 
 
+def quick_config(cfg: GOConfig) -> GOConfig:
+    """``cfg`` with one robust and one gate round per window: a solve that only needs to land
+    near the answer (the map start's screen, a place model's first pass)."""
+    return replace(cfg, irls_iters=1, gate_iters=min(cfg.gate_iters, 1))
+
+
 def map_start_solution(X, window: GOWindow, init, alternatives, cfg: GOConfig, priors) -> np.ndarray:
     """X, or the on-map solution from an alternative start that explains the ranges at least as
     well when X lies off the map (see ``GOConfig.map_start``); init, alternatives: this window's
@@ -495,7 +507,7 @@ def map_start_solution(X, window: GOWindow, init, alternatives, cfg: GOConfig, p
     starts = [start for start in alternatives  # (init None: every alternative)
               if init is None or not np.array_equal(start, init)]  # equal mostly without an anchor this window does not hear
     if cfg.map_start_screen and len(starts) > 1:  # the screen's best alone is solved in full
-        quick = replace(cfg, irls_iters=1, gate_iters=min(cfg.gate_iters, 1))
+        quick = quick_config(cfg)
         screened = [(Y, _gated_cost(Y, window, cfg)) for Y in (solve_window(window, s, quick, priors) for s in starts)]
         screened = [(Y, c) for Y, c in screened if off(Y) <= cfg.map_near]
         starts = [min(screened, key=lambda yc: yc[1])[0]] if screened else []

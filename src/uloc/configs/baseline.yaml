@@ -93,6 +93,8 @@ go:
   place_start: first  # with ranging.place_cell, GO's second pass starts from multilateration again, map start
                       # included (first), or from the first pass's solution, without a second map start
                       # (previous: less time, docs/experiments.md)
+  place_first: full   # with ranging.place_cell, GO's first pass solves each window in full, or with one robust and
+                      # one gate round (quick: it only places the ranges in the place cells; docs/experiments.md)
   sigma_learned: 0.1  # m: with learned=..., tie each tag's position to that run's estimate at each step;
                       # chosen on the spatial hold-out (Idea 4)
   learned_f_scale: 1.0  # Huber threshold of that prior, in sigmas; beyond sigma_learned * learned_f_scale m

@@ -1,10 +1,11 @@
 # @package recipe
 # The best MCD recipe with its GO on GTSAM: mcd_best's learner, and the same factor graph over the
-# same windows solved by GTSAM's Levenberg-Marquardt (go.backend=gtsam) with three speed options,
+# same windows solved by GTSAM's Levenberg-Marquardt (go.backend=gtsam) with four speed options,
 # each decided on the spatial hold-out by a rule fixed before it ran there (each hold-out sequence
 # within 1 %): the map start's alternatives screened (go.map_start_screen: the same estimates
-# there), GTSAM's Ceres-style damping (go.gtsam_damping=ceres) and the place pass started from the
-# first pass's solution (go.place_start=previous). The first two were timed on the test split
+# there), GTSAM's Ceres-style damping (go.gtsam_damping=ceres), the place pass started from the
+# first pass's solution (go.place_start=previous) and that first pass in two rounds per window
+# (go.place_first=quick). The first two were timed on the test split
 # before the recipe was written (0.46x the default GTSAM stage's time, 0.22x scipy's), a run that
 # also printed their test RMSE; with them alone, over seeds 0-4, the recipe was worse than scipy on
 # ntu_night_04 (1.50 against 1.36 m; on seed 3 the damping's doing, traced on the test output:
@@ -42,6 +43,7 @@ stages:
       - go.map_start_screen=true    # each alternative start solved in two rounds first, the best in full
       - go.gtsam_damping=ceres      # GTSAM's Ceres-style damping (fewer linear solves per window)
       - go.place_start=previous     # the place pass from the first pass's solution, no second map start
+      - go.place_first=quick        # that first pass: one robust and one gate round per window
       # baseline.yaml's GO defaults hold the rest: the learned prior (sigma 0.1 m, Huber 1 sigma,
       # only where no tag hears more than 2 anchors, without the learner's jumps of > 20 m), the
       # height and speed priors, the outlier gate and the map start
