@@ -96,14 +96,9 @@ def _solve(job: Job, bar: bool = True) -> tuple[np.ndarray, tuple[int, int]]:
     starts = Starts(problem, cfg)
     alternatives = starts.alternatives if cfg.map_start is not None else None
 
-    def once(p, init, alternatives=alternatives):
-        return solve(p, init, cfg, progress, alternatives)
-
     try:
-        if job.place is not None and cfg.place_first == "quick":  # only to place the ranges (see GOConfig)
-            X = solve(problem, starts.first, quick_config(cfg), progress, alternatives)
-        else:
-            X = once(problem, starts.first)
+        quick = job.place is not None and cfg.place_first == "quick"  # only to place the ranges (see GOConfig)
+        X = solve(problem, starts.first, quick_config(cfg) if quick else cfg, progress, alternatives)
         if job.place is None:
             return X, (0, 0)
         rel = job.place.relative_sigma(X, problem.ranges)  # each range's sigma from the place of X
@@ -111,9 +106,9 @@ def _solve(job: Job, bar: bool = True) -> tuple[np.ndarray, tuple[int, int]]:
         progress_bar.reset()
         problem = replace(problem, rel_sigma=np.where(got, rel, problem.rel_sigma))
         if cfg.place_start == "previous":  # the first pass's solution, its map start's choices made
-            X = once(problem, X, alternatives=None)
+            X = solve(problem, X, cfg, progress, None)
         else:
-            X = once(problem, starts.first)
+            X = solve(problem, starts.first, cfg, progress, alternatives)
         return X, (int(got.sum()), int((problem.ranges > 0).sum()))
     finally:
         progress_bar.close()
