@@ -144,6 +144,9 @@ def test_ctrl_c_marks_run_killed(tmp_path):
     import signal
 
     old = signal.getsignal(signal.SIGINT)
+    # Python's own Ctrl-C handler, whatever the test runner's worker inherited (a worker that
+    # ignores SIGINT would let the signal pass and the fit finish)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         with pytest.raises((KeyboardInterrupt, SystemExit)):
             fit(cfg)
