@@ -4,9 +4,10 @@
         --ckpt <learner.ckpt> [--json] [--skip-scipy] [--screen] [--ceres] [--recipe <name> ...]
         [--online-only | --skip-online] [--rows 2000] [--n-jobs 2]
 
-* offline: GO of ``recipe=mcd_best`` (power and place range models, motion priors per second,
-  stitched windows, the learned prior from ``--learned``, a learner run's predictions.csv on the
-  MCD test split; without it GO has no learned prior) over the four MCD test sequences, once with
+* offline: GO of ``recipe=mcd_best`` (its geometry stage's overrides, read from the recipe: power
+  and place range models, motion priors per second, stitched windows), the learned prior from
+  ``--learned`` (a learner run's predictions.csv on the MCD test split; without it GO has no
+  learned prior) over the four MCD test sequences, once with
   ``go.backend=gtsam`` and once with ``go.backend=scipy``, one after the other in this run, each
   in ``--n-jobs`` processes (default 2: the four sequences over two cores); the stage's seconds
   (fitting the range models included) and per-sequence RMSE of each;
@@ -70,9 +71,7 @@ def _geometry(name: str, learned: str | None, out: Path, n_jobs: int) -> tuple[f
     if name.startswith("recipe:"):
         overrides = [*recipe_geometry(name.split(":", 1)[1]), *run]
     else:
-        backend = name.split("_")[0]
-        overrides = ["data=mcd", "method=go", "ranging.model=power", "ranging.place_cell=10", "go.motion_dt=time",
-                     "go.sigma_stitch=0.1", f"go.backend={backend}", *run]
+        overrides = [*recipe_geometry("mcd_best"), f"go.backend={name.split('_')[0]}", *run]
         if "_screen" in name:
             overrides.append("go.map_start_screen=true")
         if "_ceres" in name:

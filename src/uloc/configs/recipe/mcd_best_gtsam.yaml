@@ -10,7 +10,8 @@
 # RMSE; with them alone, over seeds 0-4, the recipe was worse than scipy on ntu_night_04 (1.50
 # against 1.36 m; on seed 3 the damping's doing, traced on the test output: docs/experiments.md),
 # and the last two were added after that. With all four it is better than scipy on ntu_night_04
-# and ntu_night_13 and worse on ntu_day_02 and ntu_day_10 (docs/results.md). Everything else is mcd_best's.
+# and ntu_night_13 and worse on ntu_day_02 and ntu_day_10 (docs/results.md). Everything else is
+# mcd_best's.
 #   python -m uloc run recipe=mcd_best_gtsam seed=0
 #   python -m uloc run recipe=mcd_best_gtsam seed=0 +reuse.learner=<a mcd_best run>/learner
 name: mcd_best_gtsam
