@@ -128,40 +128,43 @@ class _Graph:
         self.w, self.cfg = window, cfg
         T, n = window.T, window.n_tags
         self.T, self.n = T, n
-        self.keys = np.arange(T * n).reshape(T, n)
+        # the position keys once, as Python ints (self.keys[t][k]): GTSAM's calls take them as they are
+        self.keys = [[key(t * n + k) for k in range(n)] for t in range(T)]
+        self.flat_keys = [k for row in self.keys for k in row]
+        self.clock_keys = [clock_key(t) for t in range(T)]
         static = gtsam.NonlinearFactorGraph()
         zero = gtsam.Values()
-        for i in range(T * n):
-            zero.insert(key(i), np.zeros(3))
+        for k in self.flat_keys:
+            zero.insert(k, np.zeros(3))
         self.zero = zero
         self.fixed = cfg.gtsam_ranges == "fixed"
         if self.fixed:  # a pinned clock key per step: pseudoranges to the known anchors are ranges
             for t in range(T):
-                static.add(gtsam.PriorFactorDouble(clock_key(t), 0.0, CLOCK_PIN))
+                static.add(gtsam.PriorFactorDouble(self.clock_keys[t], 0.0, CLOCK_PIN))
         else:
             for a, anchor in enumerate(window.anchors):
                 static.add(gtsam.NonlinearEqualityPoint3(anchor_key(a), np.asarray(anchor, float)))
         if n == 2 and cfg.lever is not None:
             lever = gtsam.noiseModel.Isotropic.Sigma(1, cfg.sigma_lever)
             for t in range(T):
-                static.add(gtsam.RangeFactor3(key(self.keys[t, 0]), key(self.keys[t, 1]), cfg.lever, lever))
+                static.add(gtsam.RangeFactor3(self.keys[t][0], self.keys[t][1], cfg.lever, lever))
         dt = window.dt
         if cfg.sigma_speed is not None and T >= 2:
             for t in range(T - 1):
                 noise = gtsam.noiseModel.Isotropic.Sigma(3, cfg.sigma_speed * dt[t] / window.w_speed[t])
                 for k in range(n):
-                    static.add(gtsam.BetweenFactorPoint3(key(self.keys[t, k]), key(self.keys[t + 1, k]),
+                    static.add(gtsam.BetweenFactorPoint3(self.keys[t][k], self.keys[t + 1][k],
                                                          np.zeros(3), noise))
         if T >= 3:  # the constant-velocity prior's second differences
             for t in range(T - 2):
                 for k in range(n):
-                    keys3 = [key(self.keys[t + j, k]) for j in range(3)]
+                    keys3 = [self.keys[t + j][k] for j in range(3)]
                     static.add(constant_velocity(keys3, dt[t], dt[t + 1], window.w_acc[t], cfg.sigma_acc, zero))
         if window.stitch is not None:
             noise = gtsam.noiseModel.Isotropic.Sigma(3, cfg.sigma_stitch)
             for t in range(len(window.stitch)):
                 for k in range(n):
-                    static.add(gtsam.PriorFactorPoint3(key(self.keys[t, k]), np.asarray(window.stitch[t, k]), noise))
+                    static.add(gtsam.PriorFactorPoint3(self.keys[t][k], np.asarray(window.stitch[t, k]), noise))
         if window.learned is not None and cfg.sigma_learned is not None:
             on = np.ones(T, bool) if cfg.learned_max_anchors is None else few_anchors(window.ranges,
                                                                                       cfg.learned_max_anchors)
@@ -173,7 +176,7 @@ class _Graph:
                     p = window.learned[t, k]
                     if np.isfinite(p).all():
                         noise = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Isotropic.Sigma(3, sigma[t, k]))
-                        static.add(gtsam.PriorFactorPoint3(key(self.keys[t, k]), np.asarray(p, float), noise))
+                        static.add(gtsam.PriorFactorPoint3(self.keys[t][k], np.asarray(p, float), noise))
         self.static = static
         # the ranges: (step, tag, anchor) of each heard one, its measurement and sigma
         heard = np.argwhere(window.ranges > 0)
@@ -181,17 +184,27 @@ class _Graph:
         self.heard = heard
         self.measured = (window.ranges[heard[:, 0], heard[:, 1], a] - window.offset[a]) / window.scale[a]
         self.sigma = np.broadcast_to(window.sigma, (len(heard),)) / window.scale[a]
+        # each range's factor built once (its noise model included: most of the cost), so that a
+        # gated round adds the kept ones' objects instead of building them again
+        self.range_factors = self._range_factors()
         self.all_ranges = self._ranges(np.ones(len(heard), bool))
 
-    def _ranges(self, keep: np.ndarray) -> gtsam.NonlinearFactorGraph:
-        cfg, graph = self.cfg, gtsam.NonlinearFactorGraph()
-        for (t, k, a), z, s in zip(self.heard[keep], self.measured[keep], self.sigma[keep], strict=True):
+    def _range_factors(self) -> list:
+        cfg, factors = self.cfg, []
+        for (t, k, a), z, s in zip(self.heard, self.measured, self.sigma, strict=True):
             noise = robust(gtsam.noiseModel.Isotropic.Sigma(1, float(s)), cfg.loss, cfg.f_scale)
             if self.fixed:
-                graph.add(gtsam.PseudorangeFactor(key(self.keys[t, k]), clock_key(int(t)), float(z),
-                                                  self.w.anchors[a], 0.0, noise))
+                factors.append(gtsam.PseudorangeFactor(self.keys[t][k], self.clock_keys[t], float(z),
+                                                       self.w.anchors[a], 0.0, noise))
             else:
-                graph.add(gtsam.RangeFactor3(key(self.keys[t, k]), anchor_key(int(a)), float(z), noise))
+                factors.append(gtsam.RangeFactor3(self.keys[t][k], anchor_key(int(a)), float(z), noise))
+        return factors
+
+    def _ranges(self, keep: np.ndarray) -> gtsam.NonlinearFactorGraph:
+        """The range factors where ``keep`` (a mask over the heard ranges), in their order."""
+        graph = gtsam.NonlinearFactorGraph()
+        for i in np.flatnonzero(keep):
+            graph.add(self.range_factors[i])
         return graph
 
     def round_graph(self, P: np.ndarray, gate: bool) -> gtsam.NonlinearFactorGraph:
@@ -208,14 +221,14 @@ class _Graph:
         if cfg.sigma_height is not None:
             z_ground = w.ground(P[..., :2].reshape(-1, 2)).reshape(self.T, self.n)
             for t, k in np.argwhere(np.isfinite(z_ground)):
-                graph.add(height(key(self.keys[t, k]), z_ground[t, k], cfg.sigma_height, self.zero))
+                graph.add(height(self.keys[t][k], z_ground[t, k], cfg.sigma_height, self.zero))
         if cfg.sigma_road is not None:
             on = np.ones(self.T, bool) if cfg.road_max_anchors is None else few_anchors(w.ranges, cfg.road_max_anchors)
             q, n = w.ground.road(P[..., :2].reshape(-1, 2), cfg.road_near)
             q, n = q.reshape(self.T, self.n, 2), n.reshape(self.T, self.n, 2)
             for t, k in np.argwhere(on[:, None] & np.isfinite(n).all(axis=-1)):
                 row = np.array([[n[t, k, 0], n[t, k, 1], 0.0]]) / cfg.sigma_road
-                jf = gtsam.JacobianFactor(key(self.keys[t, k]), row, np.array([float(n[t, k] @ q[t, k]) / cfg.sigma_road]),
+                jf = gtsam.JacobianFactor(self.keys[t][k], row, np.array([float(n[t, k] @ q[t, k]) / cfg.sigma_road]),
                                           one)
                 graph.add(linear(jf, self.zero))
         return graph
@@ -223,11 +236,11 @@ class _Graph:
     def values(self, P: np.ndarray) -> gtsam.Values:
         values = gtsam.Values()
         flat = apart(P, self.cfg.lever).reshape(-1, 3)
-        for i in range(len(flat)):
-            values.insert(key(i), np.asarray(flat[i], float))
+        for k, p in zip(self.flat_keys, flat, strict=True):
+            values.insert(k, p)
         if self.fixed:
-            for t in range(self.T):
-                values.insert(clock_key(t), 0.0)
+            for k in self.clock_keys:
+                values.insert(k, 0.0)
         else:
             for a, anchor in enumerate(self.w.anchors):
                 values.insert(anchor_key(a), np.asarray(anchor, float))
