@@ -68,6 +68,7 @@ GROUPS = {
     "calibrated": (["results/2026-12-21/mcd_best_calibrated_seed*.json"], None),
     "robust_online": (["results/2026-12-21/robustness_mcd_best_online_seed*.json"], None),
     "robust_faults": (["results/2026-12-21/robustness_mcd_robust_online_seed*.json"], None),
+    "robust_gtsam": (["results/2026-12-22/robustness_mcd_best_gtsam_seed*.json"], None),
     "run_robust": (["results/2026-12-21/mcd_robust_online_seed*.json"], None),
     "run_robust_learner": (["results/2026-12-21/mcd_robust_online_learner_seed*.json"], None),
     "ronet_cosine150": (["results/2026-12-14/ronet_mamba_cosine150_seed*.json"], None),
@@ -369,6 +370,12 @@ def mcd_robustness_faults() -> str:
     return _robustness("robust_faults", "robust_online", "mcd_best_online")
 
 
+def mcd_robustness_gtsam() -> str:
+    """robustness of recipe=mcd_best_gtsam (the batch recipe on GTSAM, seed 0's learner), beside
+    mcd_best_online's with the same learner."""
+    return _robustness("robust_gtsam", "robust_online", "mcd_best_online")
+
+
 def ronet_headline() -> str:
     ours, bilstm = group("ronet_cosine150"), group("ronet_bilstm_150")
     return (f"RoNet (centimetres, both test files; trained on three of RoNet's validation files, as its "
@@ -458,7 +465,7 @@ BLOCKS = {
                         "mcd-steps": mcd_steps, "mcd-online": mcd_online, "mcd-gtsam": mcd_gtsam,
                         "mcd-calibrated": mcd_calibrated,
                         "mcd-robustness": mcd_robustness, "mcd-robust-online": mcd_robust_online,
-                        "mcd-robustness-faults": mcd_robustness_faults,
+                        "mcd-robustness-faults": mcd_robustness_faults, "mcd-robustness-gtsam": mcd_robustness_gtsam,
                         "ronet": ronet},
 }
 
