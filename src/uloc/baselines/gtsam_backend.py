@@ -190,6 +190,7 @@ class _Graph:
         self.all_ranges = self._ranges(np.ones(len(heard), bool))
 
     def _range_factors(self) -> list:
+        """The factor of every heard range, in ``self.heard``'s order."""
         cfg, factors = self.cfg, []
         for (t, k, a), z, s in zip(self.heard, self.measured, self.sigma, strict=True):
             noise = robust(gtsam.noiseModel.Isotropic.Sigma(1, float(s)), cfg.loss, cfg.f_scale)
