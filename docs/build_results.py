@@ -299,6 +299,27 @@ def mcd_cv() -> str:
     return table(head, rows)
 
 
+#: the finished folds of ``cv recipe=mcd_best folds=loso seeds=[0]``, one result file each
+CV_BEST_FOLDS = "results/2026-12-2[0-9]/cv_mcd_best_fold*_seed0.json"
+
+
+def mcd_cv_best() -> str:
+    """The finished folds of the best recipe's cross-validation (seed 0), each beside recipe=go's
+    same fold."""
+    import json
+
+    go = group("cv_go")
+    g = go.per_seed[go.seeds[0]] if go.seeds else next(iter(go.per_seed.values()))
+    folds = [json.loads(f.read_text()) for f in sorted(ROOT.glob(CV_BEST_FOLDS))]
+    rows = []
+    for d in sorted(folds, key=lambda d: d["fold"]["index"]):
+        (seq,), m = d["fold"]["test"], d["metrics"]
+        rows.append([str(d["fold"]["index"]), seq, f"{m[f'test/rmse/{seq}']:.2f}", f"{m[f'test/rmse_G/{seq}']:.2f}",
+                     f"{g[f'test/rmse/{seq}']:.2f}"])
+    return table(["fold", "held-out sequence", "`mcd_best`, cv, seed 0 (paper metric)", "(frame G)", "GO, cv"], rows,
+                 right_from=2)
+
+
 def mcd_calibrated() -> str:
     """recipe=mcd_best_calibrated per seed beside recipe=mcd_best's same seeds (and the ratio)."""
     cal, run = group("calibrated"), group("run_best")
@@ -463,7 +484,7 @@ BLOCKS = {
                   "mcd-cv": mcd_cv},
     "docs/results.md": {"mcd-main": mcd_main, "mcd-best-seeds": mcd_best_seeds, "mcd-run": mcd_run_seeds,
                         "mcd-steps": mcd_steps, "mcd-online": mcd_online, "mcd-gtsam": mcd_gtsam,
-                        "mcd-calibrated": mcd_calibrated,
+                        "mcd-calibrated": mcd_calibrated, "mcd-cv-best": mcd_cv_best,
                         "mcd-robustness": mcd_robustness, "mcd-robust-online": mcd_robust_online,
                         "mcd-robustness-faults": mcd_robustness_faults, "mcd-robustness-gtsam": mcd_robustness_gtsam,
                         "ronet": ronet},
