@@ -18,6 +18,9 @@ log = logging.getLogger("uloc")
 def trajectory_plots(out_dir: Path, names, seq, label_mid, err, site=None, to_g=None, unit="m") -> list[Path]:
     """One figure per test sequence: labelled path coloured by the error, on the site image."""
     paths = []
+    # the site's map decoded once for all the sequences' figures (decoding it is ~0.2 s a figure)
+    show = site is not None and site.map_image is not None and site.map_extent is not None
+    image = plt.imread(site.map_image) if show else None
     for i, name in enumerate(names):
         rows = seq == i
         if not rows.any():
@@ -26,8 +29,8 @@ def trajectory_plots(out_dir: Path, names, seq, label_mid, err, site=None, to_g=
         if to_g is not None and pts.shape[1] == 3:
             pts = to_g(pts)
         fig, ax = plt.subplots(figsize=(8, 6))
-        if site is not None and site.map_image is not None and site.map_extent is not None:
-            ax.imshow(plt.imread(site.map_image), extent=site.map_extent, origin="upper", alpha=0.6)
+        if image is not None:
+            ax.imshow(image, extent=site.map_extent, origin="upper", alpha=0.6)
         if site is not None:
             ax.scatter(site.anchors[:, 0], site.anchors[:, 1], marker="^", c="red", s=60, label="anchors")
             for a, (x, y, _) in enumerate(site.anchors):
