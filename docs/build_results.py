@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import difflib
+import json
 import math
 import re
 import statistics
@@ -283,17 +284,15 @@ MCD_ALL = ("ntu_day_04", "ntu_day_05", "ntu_day_06", "ntu_day_09", "ntu_night_03
 def mcd_cv() -> str:
     """recipe=go cross-validated (leave one sequence out) per held-out sequence, beside the same
     recipe on the test split."""
-    cv, go = group("cv_go"), group("run_go")
+    m, go = _first_seed("cv_go"), group("run_go")
     head = ["held-out sequence", "GO, cv (paper metric)", "GO, cv (frame G)", "off the map", "GO, test split",
             "paper GO"]
     rows = []
     for seq in MCD_ALL:
-        m = cv.per_seed[cv.seeds[0]] if cv.seeds else next(iter(cv.per_seed.values()))
         off = m.get(f"test/frac_uncovered/{seq}", 0.0)
         rows.append([seq, f"{m[f'test/rmse/{seq}']:.2f}", f"{m[f'test/rmse_G/{seq}']:.2f}", f"{100 * off:.0f} %",
                      go.cell(f"test/rmse/{seq}") if seq in MCD else "–",
                      f"{PAPER_MCD['GO'][seq]:.2f}" if seq in MCD else "–"])
-    m = cv.per_seed[cv.seeds[0]] if cv.seeds else next(iter(cv.per_seed.values()))
     rows.append(["**mean over the 11 folds** (worst)", f"**{m['test/rmse']:.2f}** ({m['test/rmse_max']:.2f})",
                  f"{m['test/rmse_G']:.2f}", "–", "–", "–"])
     return table(head, rows)
@@ -306,10 +305,7 @@ CV_BEST_FOLDS = "results/2026-12-2[0-9]/cv_mcd_best_fold*_seed0.json"
 def mcd_cv_best() -> str:
     """The finished folds of the best recipe's cross-validation (seed 0), each beside recipe=go's
     same fold."""
-    import json
-
-    go = group("cv_go")
-    g = go.per_seed[go.seeds[0]] if go.seeds else next(iter(go.per_seed.values()))
+    g = _first_seed("cv_go")
     folds = [json.loads(f.read_text()) for f in sorted(ROOT.glob(CV_BEST_FOLDS))]
     rows = []
     for d in sorted(folds, key=lambda d: d["fold"]["index"]):
