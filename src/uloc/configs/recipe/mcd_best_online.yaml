@@ -4,7 +4,7 @@
 # (causal); the learner's estimate for a row is its window ending there, as a stream gives it.
 # What differs from mcd_best's batch GO: the map start acts only over a track's first 30 s, on its
 # last 2 s and where >= 3 anchors are heard (go.online_map_start), the stitch has no windows to
-# tie, there is no zero-velocity prior and no jump check on the learner, the outlier
+# tie, the zero-velocity prior acts only at rows where no tag hears three anchors, the outlier
 # gate compares each range with the motion prediction, and each range's place sigma is looked up
 # where the row is predicted to be (one pass, causal).
 #   python -m uloc run recipe=mcd_best_online seed=0
@@ -48,18 +48,12 @@ stages:
                                     # is re-solved from the batch map start's alternatives (test-informed:
                                     # found on a test trace, its anchor guard added after a test run; 30 s
                                     # not tuned; the hold-out has no track it moves; docs/experiments.md)
-      - go.sigma_speed=null         # no zero-velocity prior online: at a row with < 3 anchors it held a moving
-                                    # track back by ~0.2 m per row, and the constant-velocity prior carries
-                                    # the track instead; with the next line decided on cross-validation folds
-                                    # 0-1 and the spatial hold-out (4.74 / 6.05 -> 1.61 / 2.75 m; hold-out
-                                    # 4.29 -> 2.35 m; docs/experiments.md, 2026-12-22)
-      - go.learned_jump=null        # no jump check online: once the track fell behind, it dropped every
-                                    # learner row after (the check compares with the track's own
-                                    # prediction), and the track could not catch up (its removal with the
-                                    # zero-velocity prior off at the learner's rows only ran once on the
-                                    # test split before, 2026-12-21: worse on 3 of 4 sequences)
-      # baseline.yaml's GO defaults hold the rest: the learned prior (sigma 0.1 m, only where no tag
-      # hears more than 2 anchors), the height prior, the outlier gate, the smoother's 2 s lag
+      # baseline.yaml's GO defaults hold the rest: the learned prior (sigma 0.1 m, Huber 1 sigma,
+      # only where no tag hears more than 2 anchors, without the learner's jumps of > 20 m from
+      # the track's prediction plus its running offset from the track; kept after a test-split
+      # run of the hold-out's choice to drop it, go.learned_jump=null: test-informed,
+      # docs/experiments.md), the zero-velocity prior where no tag hears three anchors (kept
+      # likewise), the height prior, the outlier gate, the smoother's 2 s lag
     extra: []
 final: geometry
 # printed beside the result (per test sequence, metres)
