@@ -121,9 +121,36 @@ def test_the_jump_check_follows_a_moving_vehicle():
     lagging = np.median(learned[140:300], axis=0)  # the causal form of the batch rule's median
     assert np.linalg.norm(learned[300] - lagging, axis=-1).min() > 20
     predicted = online._predict(t[300])
-    assert np.isfinite(online._learned_ok(learned[300], predicted)).all()
-    jumped = online._learned_ok(learned[300] + np.array([30.0, 0, 0]), predicted)
+    assert np.isfinite(online._learned_ok(learned[300], predicted, t[300])).all()
+    jumped = online._learned_ok(learned[300] + np.array([30.0, 0, 0]), predicted, t[300])
     assert np.isnan(jumped).all()
+
+
+def test_the_learners_own_jump_check_drops_its_spikes_not_a_track_held_back():
+    """go.online_jump=learner: a vehicle drives at 8 m/s along anchor 0's range circle, the only
+    anchor heard after 5 s, rows 0.7 s apart; the zero-velocity prior holds the track back. The
+    check against the track drops nearly every learner row once the track has fallen behind; the
+    check against the learner's own last rows drops only its two-row 100 m spike."""
+    anchors = np.array([[0.0, 0, 5], [200, 0, 4], [0, 200, 6], [-200, 0, 5]])
+    t = np.r_[np.arange(100) * 0.05, 5.0 + np.arange(1, 41) * 0.7]
+    angle = 8 * t / 40.0
+    centre = np.stack([40 * np.cos(angle), 40 * np.sin(angle), np.full_like(t, 0.5)], 1)
+    pos = np.stack([centre, centre + np.array([0.8, 0, 0])], 1)
+    ranges = np.linalg.norm(pos[:, :, None] - anchors[None, None], axis=-1)
+    ranges[100:, :, 1:] = 0.0
+    learned = pos + np.random.default_rng(1).normal(0, 0.3, pos.shape)
+    learned[125:127] += np.array([100.0, 60, 0])
+    dropped = {}
+    for mode in ("track", "learner"):
+        online = OnlineGO(anchors, replace_cfg(sigma_learned=0.1, learned_f_scale=3.0, learned_max_anchors=2,
+                                               learned_jump=20.0, online_jump=mode), 2)
+        dropped[mode] = []
+        for i in range(len(t)):
+            if i and np.isnan(online._learned_ok(learned[i], online._predict(t[i]), t[i])).any():
+                dropped[mode].append(i)
+            online.update(t[i], ranges[i], learned[i])
+    assert dropped["learner"] == [125, 126]
+    assert len(dropped["track"]) > 30 and {125, 126} <= set(dropped["track"])
 
 
 def test_fixed_anchor_ranges_give_the_anchor_key_estimates():

@@ -59,6 +59,12 @@ class GOConfig:
     # motion there, where a moving vehicle's track would otherwise be held back)
     online_speed_prior: str = _DEFAULTS["online_speed_prior"]
     online_keep: int = _DEFAULTS["online_keep"]
+    # online: the jump check's reference, the track's prediction plus the learner's running offset
+    # from it ("track"), or the median of the learner's own last online_jump_rows rows, whose
+    # tolerance grows by online_jump_speed m/s with the time since their median row ("learner")
+    online_jump: str = _DEFAULTS["online_jump"]
+    online_jump_rows: int = _DEFAULTS["online_jump_rows"]
+    online_jump_speed: float = _DEFAULTS["online_jump_speed"]
     # online: over a track's first online_map_start s (None: off), once a second, a track that
     # lies more than map_start m from every training position, with >= 3 anchors heard, has its
     # last online_map_start_rows rows solved again as a batch window from the track, from
@@ -252,6 +258,8 @@ class GOConfig:
             bad("online_learner", "choose every or prior")
         if self.online_speed_prior not in ("few", "unlearned"):
             bad("online_speed_prior", "choose few or unlearned")
+        if self.online_jump not in ("track", "learner"):
+            bad("online_jump", "choose track or learner")
         if not isinstance(self.online_bias_correction, bool):
             bad("online_bias_correction", "true or false")
         real("online_anchor_bias", optional=True, what="a bias sigma in metres > 0")
@@ -294,6 +302,8 @@ class GOConfig:
         real("learned_sigma_power", what="a number > 0")
         real("learned_jump", optional=True, what="a distance in metres > 0")
         count("learned_jump_window", 1, "a number of steps >= 1")
+        count("online_jump_rows", 1, "a number of rows >= 1")
+        real("online_jump_speed", what="a speed in m/s > 0")
         real("sigma_road", optional=True, what="a distance in metres > 0")
         real("road_near", what="a distance in metres > 0")
         for name in ("learned_max_anchors", "road_max_anchors"):

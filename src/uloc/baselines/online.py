@@ -17,8 +17,9 @@ factors are those of the batch graph (:mod:`uloc.baselines.gtsam_backend`), buil
   extrapolating; with ``go.online_speed_prior=unlearned`` not at the rows where the learned
   prior acts either, where the learner carries the motion;
 - the learned prior where no tag hears more than ``go.learned_max_anchors`` anchors, without
-  the learner's jumps from its running median over the last ``go.learned_jump_window`` rows
-  (causal: past rows only).
+  the learner's jumps (causal: past rows only): from the track's prediction plus the learner's
+  running offset from the track (``go.online_jump=track``), or from the learner's own last rows
+  (``learner``; :meth:`OnlineGO._learned_ok`).
 
 Every row also feeds the anchor monitor (:class:`~uloc.baselines.health.AnchorMonitor`, kept
 across restarts): which anchors look dead or biased; with ``go.online_bias_correction`` the
@@ -56,6 +57,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import warnings
 from collections import deque
 
 import numpy as np
@@ -120,6 +122,10 @@ class OnlineGO:
         # was asked: a ring buffer (a median needs no order; no stacking of small arrays per row)
         self._offsets = np.full((2 * cfg.learned_jump_window + 1, n_tags, 3), np.nan)
         self._n_offsets = 0
+        # go.online_jump=learner: the learner's own last rows (positions, times), kept across tracks
+        self._own = np.full((cfg.online_jump_rows, n_tags, 3), np.nan)
+        self._own_t = np.full(cfg.online_jump_rows, np.nan)
+        self._n_own = 0
         self._history: deque = deque(maxlen=max(int(cfg.online_keep), 3))  # (row, t, positions)
         # which anchors look dead or biased, over the whole drive (a new track keeps it)
         self.monitor = AnchorMonitor(self.anchors, place)
@@ -191,17 +197,34 @@ class OnlineGO:
                 out[k] = [xy[0], xy[1], z if np.isfinite(z) else 0.0]
         return out
 
-    def _learned_ok(self, learned, predicted) -> np.ndarray | None:
+    def _learned_ok(self, learned, predicted, t: float) -> np.ndarray | None:
         """The learner's positions less its jumps, or None. A jump: the learner farther than
-        ``go.learned_jump`` m from where its recent rows put it, i.e. from the predicted position
-        plus the running median of its offset from the track over the last
-        ``2 go.learned_jump_window + 1`` rows where it was asked. (The batch rule's running median
-        of the learner itself, made causal, would lag behind a moving vehicle by half its window:
-        at 10 m/s, 40 m.)"""
+        ``go.learned_jump`` m from where its recent rows put it. With ``go.online_jump=track``:
+        from the predicted position plus the running median of its offset from the track over the
+        last ``2 go.learned_jump_window + 1`` rows where it was asked. (The batch rule's running
+        median of the learner itself, made causal, would lag behind a moving vehicle by half its
+        window: at 10 m/s, 40 m.) A track held back while the vehicle drives on then drops every
+        later learner row, and cannot catch up. With ``learner``: from the median of the learner's
+        own last ``go.online_jump_rows`` rows, the tolerance grown by ``go.online_jump_speed`` m/s
+        times the time since their median row (the lag a short median leaves), so the check never
+        depends on the track: it drops the learner's spikes, not a learner the track fell behind."""
         if learned is None:
             return None
         learned = np.asarray(learned, float)
-        if self.cfg.learned_jump is None or self._n_offsets < 3 or predicted is None:
+        if self.cfg.learned_jump is None:
+            return learned
+        if self.cfg.online_jump == "learner":
+            if self._n_own < 3:
+                return learned
+            m = min(self._n_own, len(self._own))
+            with np.errstate(invalid="ignore"), warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)  # a tag without any finite row
+                reference = np.nanmedian(self._own[:m], axis=0)
+                tolerance = self.cfg.learned_jump + self.cfg.online_jump_speed * max(t - float(np.median(self._own_t[:m])), 0.0)
+                out = learned.copy()
+                out[np.linalg.norm(learned - reference, axis=-1) > tolerance] = np.nan
+            return out
+        if self._n_offsets < 3 or predicted is None:
             return learned
         past = self._offsets[:min(self._n_offsets, len(self._offsets))]
         known = np.isfinite(past).all(axis=(1, 2))  # the rows with every tag's offset
@@ -260,7 +283,7 @@ class OnlineGO:
         elif callable(learned):  # asked only here: a learner step costs more than GO's update
             learned = learned()
         raw = None if learned is None else np.asarray(learned, float)
-        learned = self._learned_ok(raw, predicted)  # unchecked on a new track (_start cleared the offsets)
+        learned = self._learned_ok(raw, predicted, t)  # track: unchecked on a new track (_start cleared the offsets)
         prior_acts = learned is not None and cfg.sigma_learned is not None and few  # the learned prior's rows
         row = self.rows
         self.rows += 1
@@ -379,9 +402,11 @@ class OnlineGO:
             est = self._map_start(t, est)
         self._history.append((row, t, est))
         self.monitor.update(t, observed, est)
-        if raw is not None:  # the learner's offset from the track, for the jump check
+        if raw is not None:  # the learner's offset from the track and its own rows, for the jump check
             self._offsets[self._n_offsets % len(self._offsets)] = raw - est
             self._n_offsets += 1
+            self._own[self._n_own % len(self._own)], self._own_t[self._n_own % len(self._own)] = raw, t
+            self._n_own += 1
         return est
 
     def _map_start(self, t: float, est: np.ndarray) -> np.ndarray:

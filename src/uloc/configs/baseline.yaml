@@ -34,6 +34,13 @@ go:
                       # then on the test split seed 0 went from 1.45/7.73/10.99/2.14 to 1.79/8.29/12.60/4.27 m
                       # (docs/experiments.md, 2026-12-21, last)
   online_keep: 200    # rows of estimates kept for smoothed(lag) (online)
+  online_jump: track  # track | learner: online, a learner row is a jump (no prior there) where it lies farther
+                      # than learned_jump m from the track's prediction plus the learner's running offset from
+                      # the track (track), or from the median of its own last online_jump_rows rows plus
+                      # online_jump_speed m/s times the time since their median row (learner: a track held
+                      # back cannot lock the learner out); docs/experiments.md, 2026-12-22 (online)
+  online_jump_rows: 21
+  online_jump_speed: 10.0
   online_map_start: null  # s: over a track's first this many seconds, once a second, a track farther than
                       # map_start m from every training position has its last online_map_start_rows rows
                       # solved again from the batch map start's alternatives, and an on-map solution that
