@@ -61,6 +61,28 @@ def replace_cfg(**kw):
     return replace(CFG, **kw)
 
 
+def test_a_range_hundreds_of_metres_long_does_not_pull_a_fresh_track():
+    """No range for 6 s (the track starts again), then 3 s of one anchor whose ranges read 250 m
+    long, then every anchor: without go.online_gate_growth the new track follows that range
+    hundreds of metres off and is still far off at the end; with it the range is gated against
+    the last estimate at a threshold grown with the time since the geometry held the track."""
+    _, anchors, t, pos, ranges = simulate(rows=700, seed=4)
+    bad = ranges.copy()
+    keep = np.argsort((ranges > 0).any(1).sum(0))[-1]
+    bad[300:420] = 0.0
+    bad[420:480][:, :, [a for a in range(len(anchors)) if a != keep]] = 0.0
+    bad[420:480, :, keep] = np.where(bad[420:480, :, keep] > 0, bad[420:480, :, keep] + 250.0, 0.0)
+    err = {}
+    for growth in (None, 10.0):
+        online = OnlineGO(anchors, replace_cfg(online_gate_growth=growth), 2)
+        est = np.stack([online.update(t[i], bad[i]) for i in range(len(t))])
+        assert online.restarts == 1
+        err[growth] = (np.linalg.norm(est[420:480].mean(1) - pos[420:480].mean(1), axis=1).max(),
+                       rmse_mid(est[600:], pos[600:]))
+    assert err[None][0] > 100 and err[None][1] > 5
+    assert err[10.0][0] < 20 and err[10.0][1] < 0.5
+
+
 def test_a_track_starts_on_one_anchor_without_a_restart():
     """Rows with one anchor and no learner: both tags start at one point (no multilateration),
     the second is moved by the lever so the lever factor has a direction; no update fails."""

@@ -63,6 +63,10 @@ class GOConfig:
     # from it ("track"), or the median of the learner's own last online_jump_rows rows, whose
     # tolerance grows by online_jump_speed m/s with the time since their median row ("learner")
     online_jump: str = _DEFAULTS["online_jump"]
+    # online: where the geometry does not hold the track, ranges are still gated, against the
+    # prediction (or the last estimate), at outlier_gate plus this many m/s times the time since it
+    # last held (None: no gate there)
+    online_gate_growth: float | None = _DEFAULTS["online_gate_growth"]
     online_jump_rows: int = _DEFAULTS["online_jump_rows"]
     online_jump_speed: float = _DEFAULTS["online_jump_speed"]
     # online: over a track's first online_map_start s (None: off), once a second, a track that
@@ -303,6 +307,7 @@ class GOConfig:
         real("learned_jump", optional=True, what="a distance in metres > 0")
         count("learned_jump_window", 1, "a number of steps >= 1")
         count("online_jump_rows", 1, "a number of rows >= 1")
+        real("online_gate_growth", optional=True, what="a speed in m/s > 0")
         real("online_jump_speed", what="a speed in m/s > 0")
         real("sigma_road", optional=True, what="a distance in metres > 0")
         real("road_near", what="a distance in metres > 0")

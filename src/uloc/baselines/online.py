@@ -8,7 +8,10 @@ factors are those of the batch graph (:mod:`uloc.baselines.gtsam_backend`), buil
 - the row's ranges (``RangeFactor3`` to the anchor keys, the robust loss; with a place model,
   each range's sigma from the place the row is predicted at), less those that
   disagree with the motion prediction by more than ``go.outlier_gate`` m once the track holds
-  (a predictive gate: the online counterpart of the gate rounds);
+  (a predictive gate: the online counterpart of the gate rounds); with ``go.online_gate_growth``
+  also where it does not, against the prediction or the last estimate, at ``go.outlier_gate``
+  plus that many m/s times the seconds since the geometry last held a track (a range hundreds
+  of metres long from the one anchor heard would otherwise pull a fresh track after it);
 - the lever and the constant-velocity prior to the previous rows (per second with
   ``go.motion_dt=time``), the height prior at the predicted position; the zero-velocity prior
   only at rows where no tag hears three anchors: in a causal estimate it would otherwise hold
@@ -132,6 +135,7 @@ class OnlineGO:
         self._bias = np.zeros(A)  # the anchors' range biases (m) at the end of the last track (online_anchor_bias)
         self._bias_now = self._bias  # and after the last row's update
         self._resume = None  # where a new track from the online map start begins: [(t, positions)] x 2
+        self._held_t: float | None = None  # when the geometry last held a track (kept across tracks)
         self.map_starts = 0  # tracks moved by the online map start
         self._start()
 
@@ -304,9 +308,16 @@ class OnlineGO:
             values.insert(keys[k], np.asarray(init[k], float))
         # the ranges, gated against the prediction once the geometry holds the track
         gate = cfg.outlier_gate is not None and self._held >= 20 and predicted is not None
+        reference, threshold = predicted, cfg.outlier_gate
+        if not gate and cfg.outlier_gate is not None and cfg.online_gate_growth is not None and self._held_t is not None:
+            # the track not held: a looser gate, grown by online_gate_growth m/s since it last was, against
+            # the prediction or the last estimate (a new track's first row has no prediction)
+            reference = predicted if predicted is not None else (self._history[-1][2] if self._history else None)
+            threshold = cfg.outlier_gate + cfg.online_gate_growth * (t - self._held_t)
+            gate = reference is not None
         if gate:
-            resid = range_residuals(predicted[None], ranges[None], self.anchors, self.scale, self.offset, 1.0)
-            keep = np.abs(resid) <= cfg.outlier_gate
+            resid = range_residuals(reference[None], ranges[None], self.anchors, self.scale, self.offset, 1.0)
+            keep = np.abs(resid) <= threshold
         else:
             keep = np.ones(int(heard.sum()), bool)
         rel = np.ones_like(ranges) if rel_sigma is None else np.asarray(rel_sigma, float)
@@ -397,6 +408,8 @@ class OnlineGO:
             if biased and teach.any():  # the estimates the next rows' other ranges are corrected by
                 self._bias_now = self.anchor_bias()
         self._held = self._held + 1 if most >= 3 else 0
+        if self._held >= 20:
+            self._held_t = float(t)  # the last row at which the geometry held the track
         if cfg.online_map_start is not None and (self._track_t0 is None or t - self._track_t0 <= cfg.online_map_start):
             self._rows.append((t, ranges.copy(), np.array(rel, float), learned if prior_acts else np.full((n, 3), np.nan)))
             est = self._map_start(t, est)

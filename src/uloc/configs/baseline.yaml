@@ -41,6 +41,9 @@ go:
                       # back cannot lock the learner out); docs/experiments.md, 2026-12-22 (online)
   online_jump_rows: 21
   online_jump_speed: 10.0
+  online_gate_growth: null  # m/s: where the geometry does not hold the track (< 20 rows of >= 3 anchors), ranges
+                      # are still gated, at outlier_gate m plus this times the seconds since it last held (null: not
+                      # gated there) (online)
   online_map_start: null  # s: over a track's first this many seconds, once a second, a track farther than
                       # map_start m from every training position has its last online_map_start_rows rows
                       # solved again from the batch map start's alternatives, and an on-map solution that
