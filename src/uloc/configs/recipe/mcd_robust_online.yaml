@@ -4,8 +4,10 @@
 # range bias within +-1 m (probability 0.05) (model.augment, uloc.models.augment). Chosen on the
 # spatial hold-out over the plain learner (docs/experiments.md, 2026-12-21 later): clean 4.18
 # against 4.44 m, anchor 8 dead 7.3 against 21.9 m, 30 % dropout worse (5.4 against 4.2 m).
-# Its GO is mcd_best_online's as it was before the online map start (go.online_map_start), which
-# this recipe does not have: its result files ran without it.
+# Its GO is mcd_best_online's as it was before the online map start (go.online_map_start) and
+# before the learner's own jump check and the growing gate (go.online_jump=learner,
+# go.online_gate_growth=10; 2026-12-22), which this recipe does not have: its result files ran
+# without them, and its learner has not been run with them.
 #   python -m uloc run recipe=mcd_robust_online seed=0
 #   python -m uloc robustness recipe=mcd_robust_online recipe.stages.learner.ckpt_path=<its learner ckpt>
 #   python -m uloc predict recipe=mcd_robust_online ckpt_path=<learner ckpt> input=<csv> --stream
