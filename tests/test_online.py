@@ -8,9 +8,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from test_baselines import rmse_mid, simulate
+from test_baselines import l_drive, rmse_mid, simulate
 from uloc.baselines import gtsam_backend
-from uloc.baselines.go import GOConfig, GOProblem
+from uloc.baselines.go import GOConfig, GOProblem, GroundMap, path_directions
 from uloc.baselines.online import OnlineGO, solve_online
 from uloc.baselines.ranging import PlaceModel
 
@@ -173,6 +173,23 @@ def test_the_learners_own_jump_check_drops_its_spikes_not_a_track_held_back():
             online.update(t[i], ranges[i], learned[i])
     assert dropped["learner"] == [125, 126]
     assert len(dropped["track"]) > 30 and {125, 126} <= set(dropped["track"])
+
+
+def test_the_road_prior_acts_online_too():
+    """go.sigma_road online: the one-anchor turn of test_baselines' road test, row by row; the
+    prior across the mapped path at the predicted position brings the stretch closer."""
+    t, pos = l_drive()
+    anchors = np.array([[0.0, 25, 3], [40, -25, 3], [90, 20, 3], [50, 80, 3]])
+    ranges = np.linalg.norm(pos[:, :, None] - anchors[None, None], axis=-1)
+    ranges = ranges + np.random.default_rng(0).normal(0, 0.1, ranges.shape)
+    ranges[120:320, :, 1:] = 0.0
+    ground = GroundMap(pos, directions=path_directions(pos, t))
+    err = {}
+    for sigma in (None, 1.0):
+        online = OnlineGO(anchors, replace_cfg(sigma_height=0.5, sigma_road=sigma), 2, ground=ground)
+        est = np.stack([online.update(t[i], ranges[i]) for i in range(len(t))])
+        err[sigma] = rmse_mid(est[120:320], pos[120:320])
+    assert err[1.0] < 0.85 * err[None], err  # 31.5 m -> 23.5 m
 
 
 def test_fixed_anchor_ranges_give_the_anchor_key_estimates():

@@ -109,6 +109,14 @@ def height(k: int, z: float, sigma: float, zero: gtsam.Values):
     return linear(jf, zero)
 
 
+def road(k: int, q: np.ndarray, n: np.ndarray, sigma: float, zero: gtsam.Values):
+    """A tag's xy offset across the prior map's path (``sigma`` m): along the path's unit normal
+    ``n`` (2,) from the nearest training position ``q`` (2,)."""
+    jf = gtsam.JacobianFactor(k, np.array([[n[0], n[1], 0.0]]) / sigma, np.array([float(n @ q) / sigma]),
+                              gtsam.noiseModel.Unit.Create(1))
+    return linear(jf, zero)
+
+
 def apart(P: np.ndarray, lever: float | None) -> np.ndarray:
     """Tag positions (..., tags, 3) with the second tag moved ``lever`` m along x wherever the two
     coincide: a range factor between coinciding points has no direction (its Jacobian is 0/0)."""
@@ -218,7 +226,6 @@ class _Graph:
             graph.push_back(self._ranges(np.abs(r) <= cfg.outlier_gate))
         else:
             graph.push_back(self.all_ranges)
-        one = gtsam.noiseModel.Unit.Create(1)
         if cfg.sigma_height is not None:
             z_ground = w.ground(P[..., :2].reshape(-1, 2)).reshape(self.T, self.n)
             for t, k in np.argwhere(np.isfinite(z_ground)):
@@ -228,10 +235,7 @@ class _Graph:
             q, n = w.ground.road(P[..., :2].reshape(-1, 2), cfg.road_near)
             q, n = q.reshape(self.T, self.n, 2), n.reshape(self.T, self.n, 2)
             for t, k in np.argwhere(on[:, None] & np.isfinite(n).all(axis=-1)):
-                row = np.array([[n[t, k, 0], n[t, k, 1], 0.0]]) / cfg.sigma_road
-                jf = gtsam.JacobianFactor(self.keys[t][k], row, np.array([float(n[t, k] @ q[t, k]) / cfg.sigma_road]),
-                                          one)
-                graph.add(linear(jf, self.zero))
+                graph.add(road(self.keys[t][k], q[t, k], n[t, k], cfg.sigma_road, self.zero))
         return graph
 
     def values(self, P: np.ndarray) -> gtsam.Values:

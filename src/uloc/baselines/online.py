@@ -13,7 +13,9 @@ factors are those of the batch graph (:mod:`uloc.baselines.gtsam_backend`), buil
   plus that many m/s times the seconds since the geometry last held a track (a range hundreds
   of metres long from the one anchor heard would otherwise pull a fresh track after it);
 - the lever and the constant-velocity prior to the previous rows (per second with
-  ``go.motion_dt=time``), the height prior at the predicted position; the zero-velocity prior
+  ``go.motion_dt=time``), the height prior at the predicted position (and with ``go.sigma_road``
+  the road prior there, at the rows where no tag hears more than ``go.road_max_anchors``
+  anchors); the zero-velocity prior
   only at rows where no tag hears three anchors: in a causal estimate it would otherwise hold
   every moving row back towards the previous one (on simulated data at 3 m/s, 0.85 m against
   0.26 m without it), while through an outage it still holds the position instead of
@@ -79,6 +81,7 @@ from uloc.baselines.gtsam_backend import (
     constant_velocity,
     height,
     key,
+    road,
     robust,
 )
 from uloc.baselines.health import AnchorMonitor
@@ -372,6 +375,11 @@ class OnlineGO:
             z = self.ground(np.asarray(init, float)[:, :2])
             for k in np.flatnonzero(np.isfinite(z)):
                 graph.add(height(keys[k], z[k], cfg.sigma_height, _zeros([keys[k]])))
+        if cfg.sigma_road is not None and self.ground is not None and (
+                cfg.road_max_anchors is None or most <= cfg.road_max_anchors):  # across the map's path there
+            q, normal = self.ground.road(np.asarray(init, float)[:, :2], cfg.road_near)
+            for k in np.flatnonzero(np.isfinite(normal).all(axis=-1)):
+                graph.add(road(keys[k], q[k], normal[k], cfg.sigma_road, _zeros([keys[k]])))
         if prior_acts:
             huber = gtsam.noiseModel.mEstimator.Huber.Create(cfg.learned_f_scale)
             noise = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Isotropic.Sigma(3, cfg.sigma_learned))
