@@ -38,7 +38,8 @@ go:
                       # than learned_jump m from the track's prediction plus the learner's running offset from
                       # the track (track), or from the median of its own last online_jump_rows rows plus
                       # online_jump_speed m/s times the time since their median row (learner: a track held
-                      # back cannot lock the learner out); docs/experiments.md, 2026-12-22 (online)
+                      # back cannot lock the learner out; designed after a test trace: test-informed, in
+                      # mcd_best_online by the cv folds; docs/experiments.md, 2026-12-22) (online)
   online_jump_rows: 21
   online_jump_speed: 10.0
   online_gate_growth: null  # m/s: where the geometry does not hold the track (< 20 rows of >= 3 anchors), ranges
