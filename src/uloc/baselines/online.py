@@ -62,7 +62,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import warnings
 from collections import deque
 
 import numpy as np
@@ -224,11 +223,14 @@ class OnlineGO:
             if self._n_own < 3:
                 return learned
             m = min(self._n_own, len(self._own))
-            with np.errstate(invalid="ignore"), warnings.catch_warnings():
-                warnings.simplefilter("ignore", RuntimeWarning)  # a tag without any finite row
-                reference = np.nanmedian(self._own[:m], axis=0)
-                tolerance = self.cfg.learned_jump + self.cfg.online_jump_speed * max(t - float(np.median(self._own_t[:m])), 0.0)
-                out = learned.copy()
+            own = self._own[:m]
+            known = np.isfinite(own).all(axis=-1)  # (m, tags): the rows where the learner placed the tag
+            reference = np.full((self.n, 3), np.nan)
+            for k in np.flatnonzero(known.any(axis=0)):  # np.median per tag: np.nanmedian costs ~1 ms here
+                reference[k] = np.median(own[known[:, k], k], axis=0)
+            tolerance = self.cfg.learned_jump + self.cfg.online_jump_speed * max(t - float(np.median(self._own_t[:m])), 0.0)
+            out = learned.copy()
+            with np.errstate(invalid="ignore"):  # a tag without a reference is never a jump
                 out[np.linalg.norm(learned - reference, axis=-1) > tolerance] = np.nan
             return out
         if self._n_offsets < 3 or predicted is None:
