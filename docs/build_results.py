@@ -56,7 +56,7 @@ GROUPS = {
     "best": (["results/2026-12-14/mcd_go_power_place_prior_time_stitch_seed*.json"], None),
     "run_best": (["results/2026-12-20/mcd_best_seed*.json", "results/2026-12-21/mcd_best_seed*.json"], None),
     "run_go": (["results/2026-12-20/recipe_go_seed*.json"], None),
-    "run_online": (["results/2026-12-22/mcd_best_online_seed[0-9].json"], None),
+    "run_online": (["results/2026-12-22/mcd_best_online_gate_seed[0-9].json"], None),
     # recipe=mcd_best on the learners of run_online's files: seeds 2-4 as run, seeds 0 and 1 with
     # the learners fitted again for the online recipe (+reuse.learner; theirs of run_best are gone)
     "run_best_paired": (["results/2026-12-21/mcd_best_seed[0-9].json", "results/2026-12-21/mcd_best_refit_seed*.json"],
