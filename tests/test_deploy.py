@@ -11,6 +11,7 @@ import torch
 import torch.nn.functional as F
 from conftest import TINY_SIM, run_cli_here
 
+from uloc.errors import ULocError
 from uloc.evaluation.uncertainty import gaussian_scores, nominal_region, reliability_curve
 from uloc.models.module import UWBLocalizer
 from uloc.models.streaming import (
@@ -125,6 +126,29 @@ def test_rolling_stream_for_models_that_cannot_step():
     got = torch.stack([o[0] for o in (stream.push(r) for r in rows) if o is not None])
     windows = torch.stack([rows[i : i + s] for i in range(len(rows) - s + 1)])
     torch.testing.assert_close(got, m.predict_positions(windows)[0][:, -1], atol=1e-5, rtol=1e-5)
+
+
+def test_the_export_check_allows_rounding_relative_to_the_outputs(tmp_path, monkeypatch):
+    """The export check accepts an exported model that differs by float32 rounding relative to
+    its outputs (positions of hundreds of metres), and refuses one 1 mm off with a one-line error."""
+    import uloc.tasks.export as ex
+
+    m = _module(MAMBA, head="gaussian")
+    with torch.no_grad():
+        m.y_min.add_(300.0)  # a large site: positions around 300 m
+    real = ex.load_exported
+
+    def perturbed(change):
+        def load(path, fmt="export"):
+            model = real(path, fmt)
+            return lambda x: tuple(change(o) for o in model(x))
+        return load
+
+    monkeypatch.setattr(ex, "load_exported", perturbed(lambda o: o * (1 + 5e-7)))
+    assert ex.export_module(m, 6, tmp_path / "a.pt2") > 1e-5  # beyond an absolute 1e-5, within rounding
+    monkeypatch.setattr(ex, "load_exported", perturbed(lambda o: o + 1e-3))
+    with pytest.raises(ULocError, match="differs from the checkpoint"):
+        ex.export_module(m, 6, tmp_path / "b.pt2")
 
 
 @pytest.mark.parametrize("fmt", ["export", "torchscript"])

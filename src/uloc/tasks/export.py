@@ -72,9 +72,12 @@ def load_exported(path: str | Path, fmt: str | None = None):
     return torch.export.load(str(path)).module()
 
 
-def export_module(module, seq_len: int, path: Path, fmt: str = "export", atol: float = 1e-5) -> float:
+def export_module(module, seq_len: int, path: Path, fmt: str = "export", atol: float = 1e-5,
+                  rtol: float = 1e-6) -> float:
     """Export, save, reload and compare on a batch of another size; returns the largest
-    difference to the original (a one-line error above ``atol``)."""
+    difference to the original (a one-line error where one exceeds ``atol + rtol * |original|``:
+    the outputs are positions in metres, hundreds on a large site, where float32 itself spaces
+    values 3e-5 m apart, and the exported graph may round in another order)."""
     if fmt not in FORMATS:
         raise ULocError(f"format={fmt}: choose from {', '.join(FORMATS)}")
     module.eval()
@@ -101,8 +104,10 @@ def export_module(module, seq_len: int, path: Path, fmt: str = "export", atol: f
     want = want if isinstance(want, tuple) else (want,)
     got = got if isinstance(got, tuple) else (got,)
     diff = max(float((a - b).abs().max()) for a, b in zip(want, got, strict=True))
-    if diff > atol:
-        raise ULocError(f"export {path}: the exported model differs from the checkpoint by {diff:.2e} (> {atol})")
+    excess = max(float(((a - b).abs() - atol - rtol * a.abs()).max()) for a, b in zip(want, got, strict=True))
+    if excess > 0:
+        raise ULocError(f"export {path}: the exported model differs from the checkpoint by {diff:.2e} "
+                        f"(more than {atol} + {rtol} x the output)")
     return diff
 
 
