@@ -70,6 +70,8 @@ GROUPS = {
     "robust_online": (["results/2026-12-21/robustness_mcd_best_online_seed*.json"], None),
     "robust_faults": (["results/2026-12-21/robustness_mcd_robust_online_seed*.json"], None),
     "robust_gtsam": (["results/2026-12-22/robustness_mcd_best_gtsam_seed*.json"], None),
+    # recipe=mcd_best_online since 2026-12-22 (the learner's own jump check, the growing gate)
+    "robust_online_gate": (["results/2026-12-22/robustness_mcd_best_online_gate_seed*.json"], None),
     "run_robust": (["results/2026-12-21/mcd_robust_online_seed*.json"], None),
     "run_robust_learner": (["results/2026-12-21/mcd_robust_online_learner_seed*.json"], None),
     "ronet_cosine150": (["results/2026-12-14/ronet_mamba_cosine150_seed*.json"], None),
@@ -393,6 +395,12 @@ def mcd_robustness_gtsam() -> str:
     return _robustness("robust_gtsam", "robust_online", "mcd_best_online")
 
 
+def mcd_robustness_online_gate() -> str:
+    """robustness of recipe=mcd_best_online as it is since 2026-12-22 (seed 0's learner), beside
+    the same recipe's run of 2026-12-21 with that learner."""
+    return _robustness("robust_online_gate", "robust_online", "`mcd_best_online` of 2026-12-21")
+
+
 def ronet_headline() -> str:
     ours, bilstm = group("ronet_cosine150"), group("ronet_bilstm_150")
     return (f"RoNet (centimetres, both test files; trained on three of RoNet's validation files, as its "
@@ -483,6 +491,7 @@ BLOCKS = {
                         "mcd-calibrated": mcd_calibrated, "mcd-cv-best": mcd_cv_best,
                         "mcd-robustness": mcd_robustness, "mcd-robust-online": mcd_robust_online,
                         "mcd-robustness-faults": mcd_robustness_faults, "mcd-robustness-gtsam": mcd_robustness_gtsam,
+                        "mcd-robustness-online-gate": mcd_robustness_online_gate,
                         "ronet": ronet},
 }
 
