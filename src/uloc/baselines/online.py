@@ -316,10 +316,11 @@ class OnlineGO:
         reference, threshold = predicted, cfg.outlier_gate
         if not gate and cfg.outlier_gate is not None and cfg.online_gate_growth is not None and self._held_t is not None:
             # the track not held: a looser gate, grown by online_gate_growth m/s since it last was, against
-            # the prediction or the last estimate (a new track's first row has no prediction)
-            reference = predicted if predicted is not None else (self._history[-1][2] if self._history else None)
+            # the prediction or the last estimate (a new track's first row has no prediction; a track
+            # once held has left an estimate)
+            reference = predicted if predicted is not None else self._history[-1][2]
             threshold = cfg.outlier_gate + cfg.online_gate_growth * (t - self._held_t)
-            gate = reference is not None
+            gate = True
         if gate:
             resid = range_residuals(reference[None], ranges[None], self.anchors, self.scale, self.offset, 1.0)
             keep = np.abs(resid) <= threshold
@@ -428,7 +429,8 @@ class OnlineGO:
         if raw is not None:  # the learner's offset from the track and its own rows, for the jump check
             self._offsets[self._n_offsets % len(self._offsets)] = raw - est
             self._n_offsets += 1
-            self._own[self._n_own % len(self._own)], self._own_t[self._n_own % len(self._own)] = raw, t
+            i = self._n_own % len(self._own)
+            self._own[i], self._own_t[i] = raw, t
             self._n_own += 1
         return est
 

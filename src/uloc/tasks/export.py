@@ -103,9 +103,9 @@ def export_module(module, seq_len: int, path: Path, fmt: str = "export", atol: f
         want, got = wrapper(x), loaded(x)
     want = want if isinstance(want, tuple) else (want,)
     got = got if isinstance(got, tuple) else (got,)
-    diff = max(float((a - b).abs().max()) for a, b in zip(want, got, strict=True))
-    excess = max(float(((a - b).abs() - atol - rtol * a.abs()).max()) for a, b in zip(want, got, strict=True))
-    if excess > 0:
+    gaps = [(a - b).abs() for a, b in zip(want, got, strict=True)]
+    diff = max(float(g.max()) for g in gaps)
+    if any(bool((g > atol + rtol * a.abs()).any()) for g, a in zip(gaps, want, strict=True)):
         raise ULocError(f"export {path}: the exported model differs from the checkpoint by {diff:.2e} "
                         f"(more than {atol} + {rtol} x the output)")
     return diff
