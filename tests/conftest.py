@@ -8,12 +8,13 @@ import sys
 import traceback
 from pathlib import Path
 
+import numpy as np
 import pytest
 from hydra import compose, initialize_config_module
 from hydra.core.global_hydra import GlobalHydra
 from hydra.core.hydra_config import HydraConfig
 
-from uloc.data.sim import write_sim_dataset
+from uloc.data.sim import SimConfig, sim_path, write_sim_dataset
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -161,3 +162,26 @@ def compose_cfg(tmp_path: Path, overrides: list[str], config_name: str = "fit"):
 @pytest.fixture
 def sim_root(tmp_path) -> Path:
     return write_sim_dataset(tmp_path / "simroot", {"a": 300, "b": 200}, seed=3)
+
+
+# RoNet's layout (no header, 8 ranges then x, y), for data=ronet
+RONET_FILES = {"val/02-22": 500, "val/02-25": 500, "val/02_11_00-28": 500, "val/02-32": 200,
+               "test/02-38": 200, "test/fast-02-27": 200}
+
+
+def write_ronet(root: Path, seed: int = 0) -> dict[str, np.ndarray]:
+    """RoNet CSVs (no header; ranges to anchors 0..7, then x, y in metres) of walks in a 6 m x
+    5 m room, under ``root``/ronet/ as data=ronet expects; returns each file's rows."""
+    rng = np.random.default_rng(seed)
+    room = SimConfig(width=6.0, height=5.0, speed=1.0)
+    anchors = np.c_[rng.uniform([0, 0], [room.width, room.height], size=(8, 2)), rng.uniform(0.5, 2.5, 8)]
+    rows = {}
+    for name, n in RONET_FILES.items():
+        pos, _ = sim_path(room, n, rng)
+        tag = np.c_[pos[:, :2], np.full(n, 1.0)]
+        ranges = np.linalg.norm(tag[:, None] - anchors[None], axis=-1) + rng.normal(0, 0.05, (n, 8))
+        rows[name] = np.c_[np.maximum(ranges, 0.01), pos[:, :2]]
+        path = root / "ronet" / f"{name}.csv"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savetxt(path, rows[name], delimiter=",", fmt="%.6f")
+    return rows

@@ -992,3 +992,33 @@ def test_go_defaults_have_one_source():
     cfg = GOConfig()
     assert {k: getattr(cfg, k) for k in node} == node
     assert GOConfig.plain().sigma_height is None and GOConfig.plain().sigma_range == node["sigma_range"]
+
+
+@pytest.mark.slow
+def test_go_on_planar_data_without_a_site_calibrates_its_anchors(tmp_path, capsys):
+    """RoNet's layout (2-D labels, no site file): GO with anchors=calibrated fits the anchors to
+    the training labels (the tags on the plane z = 0) and scores x, y in centimetres; a learned
+    prior in x, y (learned=, at every row) pulls it to the learner's estimates; anchors=surveyed
+    is a one-line error naming what is missing."""
+    from conftest import write_ronet
+
+    from uloc.errors import ULocError
+    from uloc.tasks.baseline import baseline
+
+    write_ronet(tmp_path / "root")
+    data = ["data=ronet", f"data.root={tmp_path / 'root'}", "method=go", "logger=none", "go.sigma_range=0.05"]
+    plain, _ = baseline(compose_cfg(tmp_path / "go", [*data, "anchors=calibrated"], "baseline"))
+    assert "no survey to compare with" in capsys.readouterr().out
+    assert 0.5 < plain["test/rmse_cm"] < 6.0, plain  # ranges with 5 cm of noise, eight anchors
+    frame = pd.read_csv(tmp_path / "go" / "out" / "predictions.csv")
+    assert [c for c in frame.columns if c.startswith(("pred_", "label_"))] == [
+        "pred_pt0x", "pred_pt0y", "label_pt0x", "label_pt0y"]
+    # a learner that is right everywhere, as the prior at every row: GO follows it
+    frame[["pred_pt0x", "pred_pt0y"]] = frame[["label_pt0x", "label_pt0y"]].to_numpy()
+    frame.to_csv(tmp_path / "perfect.csv", index=False)
+    hybrid, _ = baseline(compose_cfg(tmp_path / "hybrid", [
+        *data, "anchors=calibrated", f"learned={tmp_path / 'perfect.csv'}", "go.learned_max_anchors=null",
+        "go.sigma_learned=0.01"], "baseline"))
+    assert hybrid["test/rmse_cm"] < 0.5 * plain["test/rmse_cm"], (hybrid, plain)
+    with pytest.raises(ULocError, match="anchors=surveyed needs the surveyed anchors .*anchors=calibrated"):
+        baseline(compose_cfg(tmp_path / "bad", [*data, "anchors=surveyed"], "baseline"))

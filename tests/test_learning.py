@@ -18,10 +18,9 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
-from conftest import cli_ok, compose_cfg
+from conftest import cli_ok, compose_cfg, write_ronet
 from scipy.spatial import cKDTree
 
-from uloc.data.sim import SimConfig, sim_path
 from uloc.evaluation.estimates import Estimates, Layout
 from uloc.evaluation.scoring import rmse, score
 from uloc.tasks import fit
@@ -146,28 +145,6 @@ def test_compiled_mamba_learns_to_half_the_training_means_rmse_in_metres(tmp_pat
 
 
 # -- RoNet's layout: centimetres -----------------------------------------------------------
-
-RONET_FILES = {"val/02-22": 500, "val/02-25": 500, "val/02_11_00-28": 500, "val/02-32": 200,
-               "test/02-38": 200, "test/fast-02-27": 200}
-
-
-def write_ronet(root: Path, seed: int = 0) -> dict[str, np.ndarray]:
-    """RoNet CSVs (no header; ranges to anchors 0..7, then x, y in metres) of walks in a 6 m x
-    5 m room, under ``root``/ronet/ as data=ronet expects; returns each file's rows."""
-    rng = np.random.default_rng(seed)
-    room = SimConfig(width=6.0, height=5.0, speed=1.0)
-    anchors = np.c_[rng.uniform([0, 0], [room.width, room.height], size=(8, 2)), rng.uniform(0.5, 2.5, 8)]
-    rows = {}
-    for name, n in RONET_FILES.items():
-        pos, _ = sim_path(room, n, rng)
-        tag = np.c_[pos[:, :2], np.full(n, 1.0)]
-        ranges = np.linalg.norm(tag[:, None] - anchors[None], axis=-1) + rng.normal(0, 0.05, (n, 8))
-        rows[name] = np.c_[np.maximum(ranges, 0.01), pos[:, :2]]
-        path = root / "ronet" / f"{name}.csv"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        np.savetxt(path, rows[name], delimiter=",", fmt="%.6f")
-    return rows
-
 
 def test_ronet_layout_reports_centimetres_of_metre_predictions(tmp_path):
     rows = write_ronet(tmp_path / "ronet_root")

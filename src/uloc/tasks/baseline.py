@@ -152,18 +152,25 @@ class Geometry:
     extra: dict
 
 
+def in_space(pos: np.ndarray) -> np.ndarray:
+    """Positions (..., pos_dim) as GO's 3-D points: planar labels (RoNet's x, y) on the plane
+    z = 0, the plane the tags move in; 3-D positions as they are."""
+    pos = np.asarray(pos, float)
+    return pos if pos.shape[-1] == 3 else np.concatenate([pos, np.zeros(pos.shape[:-1] + (1,))], axis=-1)
+
+
 def geometry(cfg, go_cfg: GOConfig, method: str = "go") -> Geometry:
     """The site's :class:`Geometry` for ``cfg`` (a ``baseline`` config), fitted on its training
     sequences where an option needs them."""
     which, ranging, road = str(cfg.anchors), cfg.ranging.model, go_cfg.sigma_road
     dm = builders.build_datamodule(cfg.data)
-    if not hasattr(dm, "site"):
-        raise ULocError(f"data={dm.name}: the baselines need a site file with anchors (MCD-layout data)")
     dm.set_scaler({"x_min": np.zeros(1), "x_span": np.ones(1), "y_min": np.zeros(1), "y_span": np.ones(1)})
     dm.setup("test")
-    site = dm.site()
-    if site is None:
-        raise ULocError(f"data={dm.name}: no site.yaml next to the label folders of {dm.root}")
+    site = dm.site() if hasattr(dm, "site") else None  # data without a site file (RoNet): calibrated anchors only
+    if site is None and which == "surveyed":
+        where = f"no site.yaml next to the label folders of {dm.root}" if hasattr(dm, "site") else "no site file"
+        raise ULocError(f"data={dm.name}: anchors=surveyed needs the surveyed anchors ({where}); "
+                        "anchors=calibrated fits them to the training labels")
     label_in_l = getattr(dm, "label_source", "gndtruth") == "slamprior"
     extra: dict[str, float] = {}
     needs_ground = method == "go" and any(v is not None for v in (go_cfg.sigma_height, go_cfg.map_start, road))
@@ -173,7 +180,7 @@ def geometry(cfg, go_cfg: GOConfig, method: str = "go") -> Geometry:
         what = ("anchors=calibrated" if which == "calibrated" else "ranging.model=power" if ranging is not None
                 else "go.sigma_height / go.map_start / go.sigma_road")
         raise ULocError(f"{what} needs training sequences (data.train)")
-    train_pos = np.concatenate([s.pos[:, list(dm.tag_index)] for s in train]) if train else None
+    train_pos = np.concatenate([in_space(s.pos[:, list(dm.tag_index)]) for s in train]) if train else None
     if which == "surveyed":
         anchors, scale, offset = site.anchors, None, None  # frame G
         to_label = site.to_l if label_in_l else (lambda p: p)
@@ -183,12 +190,15 @@ def geometry(cfg, go_cfg: GOConfig, method: str = "go") -> Geometry:
                                 fit_scale=bool(cfg.calibration.fit_scale))
         anchors, scale, offset = cal.anchors, cal.scale, cal.offset  # the labels' frame
         to_label = lambda p: p  # noqa: E731
-        in_g = dm.label_to_g(site)(cal.anchors)
-        err = np.linalg.norm(in_g - site.anchors, axis=1)
-        print("[uloc] calibrated anchors (error to the surveyed positions, frame G):")
-        print(f"{'anchor':>6} {'ranges':>8} {'error m':>8} {'scale':>7} {'offset m':>9} {'rms m':>7}")
+        # the error to the survey where there is one (frame G); without a site file, NaN
+        err = (np.full(len(anchors), np.nan) if site is None
+               else np.linalg.norm(dm.label_to_g(site)(cal.anchors) - site.anchors, axis=1))
+        print("[uloc] calibrated anchors (" + ("no survey to compare with" if site is None
+              else "error to the surveyed positions, frame G") + "):")
+        print(f"{'anchor':>6} {'ranges':>8} {'error m':>8} {'scale':>7} {'offset m':>9} {'rms m':>7}   position m")
         for a in range(len(err)):
-            print(f"{a:>6} {cal.n_ranges[a]:>8} {err[a]:>8.2f} {cal.scale[a]:>7.3f} {cal.offset[a]:>9.2f} {cal.rms_residual[a]:>7.2f}")
+            print(f"{a:>6} {cal.n_ranges[a]:>8} {err[a]:>8.2f} {cal.scale[a]:>7.3f} {cal.offset[a]:>9.2f} "
+                  f"{cal.rms_residual[a]:>7.2f}   {np.array2string(cal.anchors[a], precision=2)}")
             if np.isfinite(err[a]):
                 extra[f"calib/anchor_error/{a}"] = float(err[a])
         if np.isfinite(err).any():
@@ -251,11 +261,9 @@ def baseline(cfg):
     ends = split.starts + dm.seq_len - 1
     learned_rows = sigma_rows = None
     if learned_frame is not None:  # the learner's estimate at each window's last row (NaN elsewhere)
-        if dm.pos_dim != 3:
-            raise ULocError(f"learned={learned_path}: the GO prior needs 3-D positions (data pos_dim {dm.pos_dim})")
         learned_est = Estimates.from_frame(learned_frame, dm, f"learned={learned_path}")
         learned_rows = np.full((len(split.t), dm.num_tags, 3), np.nan)
-        learned_rows[ends] = learned_est.pred.reshape(len(ends), dm.num_tags, 3)
+        learned_rows[ends] = in_space(learned_est.pred.reshape(len(ends), dm.num_tags, dm.pos_dim))
         if which == "surveyed":  # into the anchors' frame
             learned_rows = dm.label_to_g(site)(learned_rows)
         if ref is not None:  # the head's sigma is the same in every rigid frame
@@ -263,9 +271,10 @@ def baseline(cfg):
                 raise ULocError(f"learned={learned_path}: go.learned_sigma_ref needs the learner's std columns "
                                 "(a model.head=gaussian run)")
             std = np.full((len(split.t), dm.num_tags, 3), np.nan)
-            std[ends] = np.sqrt(learned_est.var).reshape(len(ends), dm.num_tags, 3)
+            head = np.sqrt(learned_est.var).reshape(len(ends), dm.num_tags, dm.pos_dim)
+            std[ends] = head if dm.pos_dim == 3 else np.concatenate([head, head.mean(-1, keepdims=True)], -1)
             sigma_rows = learned_sigma_from_head(std, go_cfg)
-    pred = np.zeros((len(split.t), dm.num_tags * 3))
+    pred = np.zeros((len(split.t), dm.num_tags * dm.pos_dim))
     jobs = {}
     rows = {name: split.row_seq == i for i, name in enumerate(split.names)}  # each sequence's rows
     for name in split.names:
@@ -290,7 +299,7 @@ def baseline(cfg):
         extra["baseline/place_share"] = share
     elapsed = time.perf_counter() - t0
     for name in split.names:
-        pred[rows[name]] = to_label(estimates[name]).reshape(len(seqs[name]), -1)
+        pred[rows[name]] = to_label(estimates[name])[..., :dm.pos_dim].reshape(len(seqs[name]), -1)  # planar: x, y
     print(f"[uloc] {method} ({which} anchors): {elapsed:.1f} s for {len(split.t):,} steps"
           + (f" ({procs} processes)" if procs > 1 else ""), flush=True)
 
