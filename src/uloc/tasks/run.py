@@ -414,8 +414,12 @@ def _print_summary(recipe, name: str, stages: dict, summary: dict, metrics: dict
         unit = "cm" if keys[0].startswith("test/rmse_cm/") else "m"
         cols = list(reference)
         print(f"\n{'sequence':<16} {'RMSE ' + unit:>9}" + "".join(f" {c:>12}" for c in cols))
-        for key in keys:
-            seq = key.split("/")[-1]
+        overall = keys[0].rsplit("/", 1)[0]  # test/rmse or test/rmse_cm: over every test window
+        rows = [(key.split("/")[-1], key) for key in keys]
+        if overall in metrics and any("overall" in reference[c] for c in cols):  # a reference of the
+            # whole test split only (RoNet's paper figure): a row over every test window
+            rows.append(("overall", overall))
+        for seq, key in rows:
             ref = "".join(f" {reference[c].get(seq, float('nan')):>12.2f}" for c in cols)
             print(f"{seq:<16} {metrics[key]:>9.2f}{ref}")
     if parent.run_id:
