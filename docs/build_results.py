@@ -74,6 +74,10 @@ GROUPS = {
     "robust_online_gate": (["results/2026-12-22/robustness_mcd_best_online_gate_seed*.json"], None),
     "run_robust": (["results/2026-12-21/mcd_robust_online_seed*.json"], None),
     "run_robust_learner": (["results/2026-12-21/mcd_robust_online_learner_seed*.json"], None),
+    # RoNet without the anchors: recipe=ronet_go (GO alone), recipe=ronet_hybrid and its learners alone
+    "ronet_go": (["results/2026-12-24/ronet_go_seed*.json"], None),
+    "ronet_hybrid": (["results/2026-12-24/ronet_hybrid_seed*.json"], None),
+    "ronet_hybrid_learner": (["results/2026-12-24/ronet_hybrid_learner_seed*.json"], None),
     "ronet_cosine150": (["results/2026-12-14/ronet_mamba_cosine150_seed*.json"], None),
     "ronet_cosine60": (["results/2026-12-14/ronet_mamba_cosine60_seed*.json"], None),
     "ronet_bilstm_cosine30": (["results/2026-12-14/ronet_bilstm_cosine30_seed*.json"], None),
@@ -403,10 +407,10 @@ def mcd_robustness_online_gate() -> str:
 
 def ronet_headline() -> str:
     ours, bilstm = group("ronet_cosine150"), group("ronet_bilstm_150")
-    return (f"RoNet (centimetres, both test files; trained on three of RoNet's validation files, as its "
-            f"training files are absent from our copy): our Mamba recipe, `python -m uloc fit "
+    return (f"RoNet (centimetres, both test files; trained on three of its validation files, its "
+            f"training files being absent): our Mamba recipe, `python -m uloc fit "
             f"experiment=ronet_cosine150 seed=<s>`, **{ours.cell('test/rmse_cm')}** over {seeds_name('ronet_cosine150')} "
-            f"({ours.mean('test/rmse_cm'):.3f} unrounded, far inside the seeds' spread; chosen on these test files, "
+            f"({ours.mean('test/rmse_cm'):.3f} unrounded; chosen on these test files, "
             f"as RoNet has no hold-out) against the paper's ULOC {PAPER_RONET['ULOC']:.2f}; the paper's BiLSTM as trained here (150 epochs) "
             f"{bilstm.cell('test/rmse_cm')} against the paper's {PAPER_RONET['BiLSTM']:.2f} "
             f"([results](docs/results.md#ronet)).")
@@ -481,6 +485,19 @@ def ronet() -> str:
     return table(head, rows)
 
 
+
+def ronet_anchor_free() -> str:
+    """recipe=ronet_hybrid per seed beside its learners alone and recipe=ronet_go (no seed)."""
+    hyb, alone, go = group("ronet_hybrid"), group("ronet_hybrid_learner"), group("ronet_go")
+    head = (["test file"] + [f"hybrid, seed {s}" for s in hyb.seeds] + [f"**hybrid, {seeds_name('ronet_hybrid')}**",
+            f"learner alone, {seeds_name('ronet_hybrid_learner')}", "GO alone (`ronet_go`)", "paper ULOC"])
+    rows = []
+    for name, key in [(f, f"test/rmse_cm/{f}") for f in RONET] + [("both", "test/rmse_cm")]:
+        rows.append([name] + [hyb.seed(s, key) for s in hyb.seeds] + [bold(hyb.cell(key)), alone.cell(key),
+                    go.cell(key), f"{PAPER_RONET['ULOC']:.2f}" if name == "both" else ""])
+    return table(head, rows)
+
+
 #: file -> {block name: its generator}
 BLOCKS = {
     "README.md": {"mcd-headline": mcd_headline, "mcd-best-print": mcd_best_print,
@@ -492,7 +509,7 @@ BLOCKS = {
                         "mcd-robustness": mcd_robustness, "mcd-robust-online": mcd_robust_online,
                         "mcd-robustness-faults": mcd_robustness_faults, "mcd-robustness-gtsam": mcd_robustness_gtsam,
                         "mcd-robustness-online-gate": mcd_robustness_online_gate,
-                        "ronet": ronet},
+                        "ronet": ronet, "ronet-anchor-free": ronet_anchor_free},
 }
 
 

@@ -77,7 +77,7 @@ def test_relative_links_resolve_and_every_docs_page_is_linked():
 
 #: the result-file groups of build_results.py whose numbers come from one recipe run as committed
 RECIPE_GROUPS = ("run_best", "run_online", "run_best_paired", "run_gtsam", "run_go", "cv_go", "calibrated",
-                 "run_robust")
+                 "run_robust", "ronet_go", "ronet_hybrid")
 
 
 def test_recipe_results_come_from_the_committed_recipes(build_results):
