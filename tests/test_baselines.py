@@ -13,7 +13,7 @@ import mlflow
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import cli_ok, compose_cfg
+from conftest import cli_ok, compose_cfg, write_ronet
 
 from uloc.baselines.calibration import calibrate_anchors
 from uloc.baselines.factors import Factor
@@ -1000,8 +1000,6 @@ def test_go_on_planar_data_without_a_site_calibrates_its_anchors(tmp_path, capsy
     the training labels (the tags on the plane z = 0) and scores x, y in centimetres; a learned
     prior in x, y (learned=, at every row) pulls it to the learner's estimates; anchors=surveyed
     is a one-line error naming what is missing."""
-    from conftest import write_ronet
-
     from uloc.errors import ULocError
     from uloc.tasks.baseline import baseline
 

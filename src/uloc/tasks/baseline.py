@@ -166,9 +166,10 @@ def geometry(cfg, go_cfg: GOConfig, method: str = "go") -> Geometry:
     dm = builders.build_datamodule(cfg.data)
     dm.set_scaler({"x_min": np.zeros(1), "x_span": np.ones(1), "y_min": np.zeros(1), "y_span": np.ones(1)})
     dm.setup("test")
-    site = dm.site() if hasattr(dm, "site") else None  # data without a site file (RoNet): calibrated anchors only
+    has_site = hasattr(dm, "site")  # data without a site file (RoNet): calibrated anchors only
+    site = dm.site() if has_site else None
     if site is None and which == "surveyed":
-        where = f"no site.yaml next to the label folders of {dm.root}" if hasattr(dm, "site") else "no site file"
+        where = f"no site.yaml next to the label folders of {dm.root}" if has_site else "no site file"
         raise ULocError(f"data={dm.name}: anchors=surveyed needs the surveyed anchors ({where}); "
                         "anchors=calibrated fits them to the training labels")
     label_in_l = getattr(dm, "label_source", "gndtruth") == "slamprior"
