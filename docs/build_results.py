@@ -76,8 +76,8 @@ GROUPS = {
     "run_robust_learner": (["results/2026-12-21/mcd_robust_online_learner_seed*.json"], None),
     # RoNet without the anchors: recipe=ronet_go (GO alone), recipe=ronet_hybrid and its learners alone
     "ronet_go": (["results/2026-12-24/ronet_go_seed*.json"], None),
-    "ronet_hybrid": (["results/2026-12-24/ronet_hybrid_seed*.json"], None),
-    "ronet_hybrid_learner": (["results/2026-12-24/ronet_hybrid_learner_seed*.json"], None),
+    "ronet_hybrid": (["results/2026-12-2[45]/ronet_hybrid_seed*.json"], None),
+    "ronet_hybrid_learner": (["results/2026-12-2[45]/ronet_hybrid_learner_seed*.json"], None),
     "ronet_cosine150": (["results/2026-12-14/ronet_mamba_cosine150_seed*.json"], None),
     "ronet_cosine60": (["results/2026-12-14/ronet_mamba_cosine60_seed*.json"], None),
     "ronet_bilstm_cosine30": (["results/2026-12-14/ronet_bilstm_cosine30_seed*.json"], None),
