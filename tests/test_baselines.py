@@ -439,6 +439,37 @@ def test_map_start_picks_the_solution_on_the_prior_map():
     assert err(screened) < 1.0, err(screened)
 
 
+
+def test_learned_check_picks_the_side_of_a_three_anchor_mirror_the_learner_is_on():
+    """Three anchors heard: the truth and its mirror across their plane fit the ranges exactly,
+    and GO started nearer the mirror settles there. With ``learned_check_anchors=3`` the learned
+    prior acts at those steps where the learner agrees with the ranges (1 m off: GO lands on the
+    truth), not where it is 60 m off (the same solution as without the check); both back ends."""
+    anchors = np.array([[0.0, 0, 0], [100, 0, 0], [50, 100, 30], [0, 100, 5], [100, 100, -3]])
+    t = np.arange(200) * 0.05
+    truth = np.zeros((200, 1, 3))
+    truth[:, 0, 0], truth[:, 0, 1] = 40 + 2.0 * t, 30.0
+    ranges = np.linalg.norm(truth[:, :, None] - anchors[None, None], axis=-1)
+    ranges[:, :, 3:] = 0.0
+    normal = np.cross(anchors[1] - anchors[0], anchors[2] - anchors[0])
+    normal /= np.linalg.norm(normal)
+    mirror = truth - 2 * ((truth - anchors[0]) @ normal)[..., None] * normal  # 17 m from the truth
+    start = truth + 0.6 * (mirror - truth)
+    near = truth + np.random.default_rng(0).normal(0, 1.0, truth.shape)
+    far = truth + np.array([0.0, 60, 0])
+    kw = dict(outlier_gate=10.0, sigma_learned=0.1, learned_max_anchors=2, window=200, overlap=50)
+    err = lambda X, Y: float(np.median(np.linalg.norm(X[:, 0] - Y[:, 0], axis=1)))  # noqa: E731
+    for backend in ("scipy", "gtsam"):
+        go = lambda learned, backend=backend, **more: graph_optimize(  # noqa: E731
+            t, ranges, anchors, start, cfg=GOConfig.plain(backend=backend, **kw, **more), learned=learned)
+        assert err(go(near), mirror) < 0.1  # the prior does not act at three anchors
+        assert err(go(near, learned_check_anchors=3), truth) < 0.5
+        np.testing.assert_allclose(go(far, learned_check_anchors=3), go(far), atol=1e-6)
+    for bad, match in [(dict(outlier_gate=None), "outlier_gate"), (dict(learned_max_anchors=None), "learned_max_anchors"),
+                       (dict(learned_check_anchors=2), "> go.learned_max_anchors"), (dict(mode="online"), "batch")]:
+        with pytest.raises(OptionError, match=match):
+            GOConfig.plain(**{**kw, "learned_check_anchors": 3, **bad}).check()
+
 def _sim_with_power(cfg, anchors, rows, rng):
     """t, tag positions (T, 2, 3), ranges (T, 2, A) and power (T, 2, A, 2) of one simulated sequence."""
     truth, _ = sim_sequence(cfg, anchors, rows, rng)

@@ -17,6 +17,8 @@ its options arrive as keyword arguments. Built-in factors read their options fro
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 
@@ -46,6 +48,32 @@ def range_residuals(P, ranges, anchors, scale, offset, sigma):
 def few_anchors(ranges, most: int) -> np.ndarray:
     """(T,): the steps at which no tag hears more than ``most`` anchors."""
     return (ranges > 0).sum(axis=-1).max(axis=1) <= most
+
+
+def learned_steps(window, cfg) -> np.ndarray:
+    """(T,): the steps of ``window`` at which the learned prior acts. Every step when
+    ``learned_max_anchors`` is null; else those at which no tag hears more than that many anchors
+    (the vehicle's position under-determined), and, with ``learned_check_anchors``, also those at
+    which no tag hears more than that many where the learner agrees with the ranges: at every tag
+    that hears one, the median |range residual| at the learner's estimate within ``outlier_gate``
+    m. A few ranges can have two solutions (three anchors: a mirror across their plane); the
+    check lets the learner pick the one it is near, and keeps it out where it is far from every
+    solution (off its training map, tens of metres off)."""
+    T = window.ranges.shape[0]
+    if cfg.learned_max_anchors is None:
+        return np.ones(T, bool)
+    on = few_anchors(window.ranges, cfg.learned_max_anchors)
+    if cfg.learned_check_anchors is not None and window.learned is not None:
+        heard = window.ranges > 0  # (T, tags, A)
+        dist = np.linalg.norm(window.learned[:, :, None, :] - window.anchors[None, None], axis=-1)
+        r = np.where(heard, np.abs(window.scale * dist + window.offset - window.ranges), np.nan)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # a tag that hears nothing: an all-NaN median
+            med = np.nanmedian(r, axis=-1)  # (T, tags); NaN where the learner is unknown (its jumps)
+        hears = heard.any(axis=-1)
+        agree = (~hears | (med <= cfg.outlier_gate)).all(axis=1) & hears.any(axis=1)
+        on = on | (few_anchors(window.ranges, cfg.learned_check_anchors) & agree)
+    return on
 
 
 class Factor:
@@ -129,7 +157,7 @@ class Height(Factor):
 class Learned(Factor):
     """Each tag's position tied to the learner's at that step (``sigma_learned`` m, or per step
     and tag from its head), with a Huber loss of ``learned_f_scale`` sigmas on the distance, at
-    the steps where no tag hears more than ``learned_max_anchors`` anchors."""
+    the steps of :func:`learned_steps`."""
 
     refreshes = True
 
@@ -137,7 +165,7 @@ class Learned(Factor):
         super().__init__(cfg, window)
         w = window
         self.sigma = cfg.sigma_learned if w.learned_sigma is None else np.asarray(w.learned_sigma, float)[..., None]
-        self.on = None if cfg.learned_max_anchors is None else few_anchors(w.ranges, cfg.learned_max_anchors)[:, None]
+        self.on = None if cfg.learned_max_anchors is None else learned_steps(w, cfg)[:, None]
 
     @classmethod
     def active(cls, cfg, window):

@@ -160,6 +160,9 @@ class GOConfig:
     # step): where three or more are heard the geometry fixes the position and a learner off its
     # training map would only pull GO towards a wrong place (docs/experiments.md, Idea 4)
     learned_max_anchors: int | None = _DEFAULTS["learned_max_anchors"]
+    # with it, the prior also acts at the steps at which no tag hears more than this many anchors
+    # where the learner agrees with the ranges (uloc.baselines.factors.learned_steps; batch only)
+    learned_check_anchors: int | None = _DEFAULTS["learned_check_anchors"]
     # ... from the learner's running median (None: its raw estimates): per tag and axis over
     # 2 * learned_smooth + 1 steps. The learner's window ends are 50 ms apart and its single-window
     # errors come and go (tens of metres from one window to the next where few anchors are heard:
@@ -313,6 +316,16 @@ class GOConfig:
         real("road_near", what="a distance in metres > 0")
         for name in ("learned_max_anchors", "road_max_anchors"):
             count(name, 0, "a number of anchors >= 0", optional=True)
+        if self.learned_check_anchors is not None:
+            most = self.learned_max_anchors
+            count("learned_check_anchors", 0 if most is None else most + 1,
+                  f"a number of anchors > go.learned_max_anchors ({most})", optional=True)
+            if most is None:
+                bad("learned_check_anchors", "needs go.learned_max_anchors (the prior acts at every step without it)")
+            if self.outlier_gate is None:
+                bad("learned_check_anchors", "needs go.outlier_gate (the residual within which the learner agrees)")
+            if self.mode == "online":
+                bad("learned_check_anchors", "batch GO only (go.mode=batch)")
         if not isinstance(self.priors, dict) or not all(isinstance(v, dict) and v.get("_target_")
                                                         for v in self.priors.values()):
             raise OptionError(f"go.priors={self.priors}: expected {{<name>: {{_target_: <module.Class>, ...}}}}")
@@ -340,7 +353,7 @@ class GOConfig:
 
 #: :meth:`GOConfig.plain`: the optional priors off, the learned prior at every step and raw
 PLAIN = {"sigma_height": None, "sigma_speed": None, "outlier_gate": None, "map_start": None, "sigma_learned": None,
-         "learned_max_anchors": None, "learned_jump": None, "sigma_road": None, "sigma_stitch": None,
+         "learned_max_anchors": None, "learned_check_anchors": None, "learned_jump": None, "sigma_road": None, "sigma_stitch": None,
          "learned_smooth": None, "learned_sigma_ref": None, "online_lost": None, "online_map_start": None,
          "priors": {}}
 

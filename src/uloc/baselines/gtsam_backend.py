@@ -32,7 +32,7 @@ import functools
 
 import numpy as np
 
-from uloc.baselines.factors import few_anchors, range_residuals
+from uloc.baselines.factors import few_anchors, learned_steps, range_residuals
 
 try:  # an optional dependency of this back end only
     import gtsam
@@ -174,8 +174,7 @@ class _Graph:
                 for k in range(n):
                     static.add(gtsam.PriorFactorPoint3(self.keys[t][k], np.asarray(window.stitch[t, k]), noise))
         if window.learned is not None and cfg.sigma_learned is not None:
-            on = np.ones(T, bool) if cfg.learned_max_anchors is None else few_anchors(window.ranges,
-                                                                                      cfg.learned_max_anchors)
+            on = learned_steps(window, cfg)
             sigma = np.broadcast_to(cfg.sigma_learned if window.learned_sigma is None
                                     else np.asarray(window.learned_sigma, float), (T, n))
             huber = gtsam.noiseModel.mEstimator.Huber.Create(cfg.learned_f_scale)

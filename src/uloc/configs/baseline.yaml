@@ -113,6 +113,10 @@ go:
   learned_max_anchors: 2  # that prior only at the steps at which no tag hears more anchors (null: at every step);
                       # decided after the first two variants failed off the map on a test sequence
                       # (test-informed, Idea 4)
+  learned_check_anchors: null  # the prior also at the steps at which no tag hears more than this many anchors
+                      # where the learner agrees with the ranges (each tag's median |range residual| at its
+                      # estimate within outlier_gate m): of a mirror's two solutions, the one the learner
+                      # is near (null: off; batch only; docs/experiments.md 2026-12-25)
   learned_smooth: null  # steps: that prior from the learner's running median over 2k+1 steps (null: its raw
                       # estimates); off: chosen on the hold-out, rejected after a test run (test-informed, Idea 6)
   learned_sigma_ref: null  # m: that prior's sigma x max(1, the learner's head sigma / this) ** learned_sigma_power,
