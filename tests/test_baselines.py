@@ -439,7 +439,6 @@ def test_map_start_picks_the_solution_on_the_prior_map():
     assert err(screened) < 1.0, err(screened)
 
 
-
 def test_learned_check_picks_the_side_of_a_three_anchor_mirror_the_learner_is_on():
     """Three anchors heard: the truth and its mirror across their plane fit the ranges exactly,
     and GO started nearer the mirror settles there. With ``learned_check_anchors=3`` the learned
@@ -469,6 +468,7 @@ def test_learned_check_picks_the_side_of_a_three_anchor_mirror_the_learner_is_on
                        (dict(learned_check_anchors=2), "> go.learned_max_anchors"), (dict(mode="online"), "batch")]:
         with pytest.raises(OptionError, match=match):
             GOConfig.plain(**{**kw, "learned_check_anchors": 3, **bad}).check()
+
 
 def _sim_with_power(cfg, anchors, rows, rng):
     """t, tag positions (T, 2, 3), ranges (T, 2, A) and power (T, 2, A, 2) of one simulated sequence."""

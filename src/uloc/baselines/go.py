@@ -353,9 +353,9 @@ class GOConfig:
 
 #: :meth:`GOConfig.plain`: the optional priors off, the learned prior at every step and raw
 PLAIN = {"sigma_height": None, "sigma_speed": None, "outlier_gate": None, "map_start": None, "sigma_learned": None,
-         "learned_max_anchors": None, "learned_check_anchors": None, "learned_jump": None, "sigma_road": None, "sigma_stitch": None,
-         "learned_smooth": None, "learned_sigma_ref": None, "online_lost": None, "online_map_start": None,
-         "priors": {}}
+         "learned_max_anchors": None, "learned_check_anchors": None, "learned_jump": None, "sigma_road": None,
+         "sigma_stitch": None, "learned_smooth": None, "learned_sigma_ref": None, "online_lost": None,
+         "online_map_start": None, "priors": {}}
 
 
 def gate_learned(learned: np.ndarray, cfg: GOConfig) -> np.ndarray:
