@@ -306,20 +306,28 @@ def mcd_cv() -> str:
 
 #: the finished folds of ``cv recipe=mcd_best folds=loso seeds=[0]``, one result file each
 CV_BEST_FOLDS = "results/2026-12-2[0-9]/cv_mcd_best_fold*_seed0.json"
+#: ``recipe=<name>`` run on such a fold with that fold's learner (``+reuse.learner``), by fold
+CV_SAME_LEARNER = "results/2026-12-2[0-9]/cv_{name}_fold*_seed0.json"
+
+
+def _by_fold(pattern: str) -> dict[int, dict]:
+    return {d["fold"]["index"]: d for d in (json.loads(f.read_text()) for f in sorted(ROOT.glob(pattern)))}
 
 
 def mcd_cv_best() -> str:
     """The finished folds of the best recipe's cross-validation (seed 0), each beside recipe=go's
-    same fold."""
+    same fold and, where they ran, the batch recipe on GTSAM and the online recipe with the fold's
+    own learner."""
     g = _first_seed("cv_go")
-    folds = [json.loads(f.read_text()) for f in sorted(ROOT.glob(CV_BEST_FOLDS))]
+    same = {name: _by_fold(CV_SAME_LEARNER.format(name=name)) for name in ("mcd_best_gtsam", "mcd_best_online")}
     rows = []
-    for d in sorted(folds, key=lambda d: d["fold"]["index"]):
+    for i, d in sorted(_by_fold(CV_BEST_FOLDS).items()):
         (seq,), m = d["fold"]["test"], d["metrics"]
-        rows.append([str(d["fold"]["index"]), seq, f"{m[f'test/rmse/{seq}']:.2f}", f"{m[f'test/rmse_G/{seq}']:.2f}",
+        other = [f"{same[name][i]['metrics'][f'test/rmse/{seq}']:.2f}" if i in same[name] else "–" for name in same]
+        rows.append([str(i), seq, f"{m[f'test/rmse/{seq}']:.2f}", f"{m[f'test/rmse_G/{seq}']:.2f}", *other,
                      f"{g[f'test/rmse/{seq}']:.2f}"])
-    return table(["fold", "held-out sequence", "`mcd_best`, cv, seed 0 (paper metric)", "(frame G)", "GO, cv"], rows,
-                 right_from=2)
+    return table(["fold", "held-out sequence", "`mcd_best`, cv, seed 0 (paper metric)", "(frame G)",
+                  "`mcd_best_gtsam`, its learner", "`mcd_best_online`, its learner", "GO, cv"], rows, right_from=2)
 
 
 def mcd_calibrated() -> str:
