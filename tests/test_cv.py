@@ -14,6 +14,7 @@ from conftest import compose_cfg, require_real_root
 from test_run import SIM, TINY
 from uloc.data.readers import MCD_COLUMNS
 from uloc.errors import ULocError
+from uloc.evaluation.aggregate import aggregate_files
 from uloc.evaluation.cv import make_folds, recipe_hash
 from uloc.tasks.run import run
 
@@ -135,6 +136,46 @@ def test_the_recipe_hash_sees_what_is_computed_only():
     other = json.loads(json.dumps(base))
     other["stages"]["s"]["extra"] = ["go.sigma_range=2"]
     assert recipe_hash(base) == recipe_hash(same) != recipe_hash(other)
+
+
+def _fold_file(path: Path, index: int, held: str, rmse: float, seed: int = 0, digest: str = "a" * 16,
+               names=("a", "b", "c")) -> Path:
+    """A single cv fold's result file as ``record`` writes it for a fold run."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fold = {"index": index, "scheme": "loso", "test": [held], "train": [n for n in names if n != held]}
+    path.write_text(json.dumps({"command": f"python -m uloc run recipe=frozen seed={seed} fold.index={index}",
+                                "recipe": {"name": "r", "hash": digest}, "fold": fold,
+                                "metrics": {"test/rmse": rmse, f"test/rmse/{held}": rmse,
+                                            f"test/rmse_G/{held}": rmse + 1, "test/rmse_G": rmse + 1}}))
+    return path
+
+
+def test_aggregate_joins_single_fold_files_into_their_cv(tmp_path, capsys):
+    """Folds recorded one file each (run apart, their cv folder gone) join per seed into the cv's
+    figures: each held-out sequence from its fold, the mean over them; a missing fold is named in
+    the column, and folds of another recipe or a fold twice are refused."""
+    res = tmp_path / "res"
+    for seed, values in ((0, (1.0, 2.0, 6.0)), (1, (3.0, 2.0, 4.0))):
+        for i, (held, v) in enumerate(zip("abc", values, strict=True)):
+            _fold_file(res / f"cv_r_fold{i}_seed{seed}.json", i, held, v, seed)
+    summary = aggregate_files([str(res / "cv_r_fold*_seed*.json")], tmp_path / "agg")
+    row = summary[(summary.model == "cv_r") & (summary.metric == "test/rmse")].iloc[0]
+    assert row["mean"] == pytest.approx(3.0) and row["std"] == pytest.approx(0.0) and row["n"] == 2  # 3 and 3
+    worst = summary[(summary.model == "cv_r") & (summary.metric == "test/rmse_max")].iloc[0]
+    assert worst["mean"] == pytest.approx(5.0)  # 6 and 4
+    g = summary[(summary.model == "cv_r") & (summary.metric == "test/rmse_G/c")].iloc[0]
+    assert g["mean"] == pytest.approx(6.0)
+    assert "cv_r: seed 0 joins folds 0,1,2 of 3" in capsys.readouterr().out
+    (res / "cv_r_fold2_seed1.json").unlink()
+    summary = aggregate_files([str(res / "cv_r_fold*_seed1.json")], tmp_path / "agg2")
+    assert set(summary.model) == {"cv_r (2 of 3 folds)"}
+    assert "MISSING folds 2" in capsys.readouterr().out
+    _fold_file(res / "cv_r_fold2_seed1.json", 2, "c", 4.0, 1, digest="b" * 16)
+    with pytest.raises(ULocError, match=r"cv_r_fold2_seed1.json: recipe hash b+, but .* folds of different recipes"):
+        aggregate_files([str(res / "cv_r_fold*_seed1.json")], tmp_path / "agg3")
+    _fold_file(res / "cv_r_fold2_seed1.json", 1, "b", 2.5, 1)  # named fold 2, but its run was fold 1
+    with pytest.raises(ULocError, match=r"fold 1 of cv_r, seed 1, is also .*one file per fold and seed"):
+        aggregate_files([str(res / "cv_r_fold*_seed1.json")], tmp_path / "agg4")
 
 
 def test_a_run_folder_refuses_another_recipe(tmp_path):

@@ -25,6 +25,7 @@ from mlflow.entities import ViewType
 from omegaconf import DictConfig
 
 from uloc.errors import ULocError, read_json
+from uloc.evaluation.cv import COLUMNS, cv_metrics, n_folds
 
 log = logging.getLogger("uloc")
 
@@ -275,7 +276,8 @@ def result_group(path: str) -> str:
 
 def read_result_files(patterns: list[str], merge: dict[str, list[str]] | None = None) -> list[dict]:
     """The result files matching ``patterns`` (paths or globs), each as ``{"path", "group", "seed",
-    "metrics"}`` (its ``test/`` metrics).
+    "metrics", "fold", "hash"}`` (its ``test/`` metrics; a cv fold run's ``fold`` field, else None;
+    its recipe's hash, else None).
 
     A result file is a JSON object with the run's ``metrics`` (as its ``metrics.json`` wrote them)
     and the ``command`` that produced it; the seed is its ``seed`` field, else the command's
@@ -320,10 +322,66 @@ def read_result_files(patterns: list[str], merge: dict[str, list[str]] | None = 
             which = "no seed" if seed is None else f"seed {seed}"
             raise ULocError(f"{path}: {which} of {group} is also {seen[group, seed]}; one file per seed")
         seen[group, seed] = path
-        out.append({"path": path, "group": group, "seed": seed, "metrics": {k: float(v) for k, v in test.items()}})
+        fold, recipe = data.get("fold"), data.get("recipe")
+        out.append({"path": path, "group": group, "seed": seed, "metrics": {k: float(v) for k, v in test.items()},
+                    "fold": fold if isinstance(fold, dict) else None,
+                    "hash": recipe.get("hash") if isinstance(recipe, dict) else None})
     absent = sorted(set(renamed) - own_groups)
     if absent:
         raise ULocError(f"aggregate: merge names {absent[0]}, but no result file of that group is among files=")
+    return out
+
+
+#: a single cv fold's result file name part (``cv_mcd_best_fold4``, less its seed)
+NAME_FOLD = re.compile(r"_fold(\d+)$")
+
+
+def _split(result: dict) -> tuple:
+    fold = result["fold"]
+    return fold.get("scheme"), tuple(sorted([*fold["test"], *(fold.get("train") or [])]))
+
+
+def combine_folds(results: list[dict]) -> list[dict]:
+    """The result files of single cv folds (a ``fold`` field with its index and held-out
+    sequences, as a fold's run records it; the name ``<cv name>_fold<i>_seed<s>``) joined into one
+    result per cv name and seed, as ``cv`` writes it for its own folds (:func:`uloc.evaluation.cv.cv_metrics`:
+    each held-out sequence's metrics from its fold, ``test/rmse`` the mean over them). Refused:
+    folds of different recipes (recipe hash) or splits, and a fold twice. A cv missing folds is
+    named so (``cv_mcd_best (7 of 11 folds)``): its mean is over the folds present only."""
+    joined: dict[tuple, list[dict]] = {}
+    out = []
+    for r in results:
+        fold = r.get("fold")
+        if not fold or "index" not in fold or not fold.get("test") or not NAME_FOLD.search(r["group"]):
+            out.append(r)
+            continue
+        joined.setdefault((NAME_FOLD.sub("", r["group"]), r["seed"]), []).append(r)
+    for (group, seed), members in joined.items():
+        first, by_index = members[0], {}
+        for r in members:
+            if r["hash"] != first["hash"]:
+                raise ULocError(f"{r['path']}: recipe hash {r['hash']}, but {first['path']} has {first['hash']}: "
+                                "folds of different recipes are not combined")
+            if _split(r) != _split(first):
+                raise ULocError(f"{r['path']}: a fold of another split ({_split(r)[0]} over {list(_split(r)[1])}) "
+                                f"than {first['path']} ({_split(first)[0]} over {list(_split(first)[1])})")
+            index = int(r["fold"]["index"])
+            if index in by_index:
+                raise ULocError(f"{r['path']}: fold {index} of {group}, seed {seed}, is also {by_index[index]['path']}; "
+                                "one file per fold and seed")
+            by_index[index] = r
+        per_sequence = {seq: {c: r["metrics"][f"test/{c}/{seq}"] for c in COLUMNS if f"test/{c}/{seq}" in r["metrics"]}
+                        for r in members for seq in r["fold"]["test"]}
+        scheme, sequences = _split(first)
+        total = n_folds(scheme, list(sequences))
+        missing = sorted(set(range(total)) - set(by_index))
+        name = group if not missing else f"{group} ({len(by_index)} of {total} folds)"
+        print(f"[uloc] aggregate {group}: seed {seed} joins folds {','.join(map(str, sorted(by_index)))} of {total} "
+              f"(recipe hash {first['hash']})" + (f"; MISSING folds {','.join(map(str, missing))}: its means are "
+                                                  "over the folds present" if missing else ""), flush=True)
+        out.append({"path": ", ".join(r["path"] for r in members), "group": name, "seed": seed,
+                    "metrics": cv_metrics(per_sequence), "fold": None, "hash": first["hash"],
+                    "folds": sorted(by_index), "n_folds": total})
     return out
 
 
@@ -345,9 +403,9 @@ def _merge_map(merge: dict[str, list[str]] | None) -> dict[str, str]:
 def aggregate_files(patterns: list[str], out_dir: Path, seeds: list[int] | None = None,
                     title: str = "Result files", merge: dict[str, list[str]] | None = None) -> pd.DataFrame:
     """Mean ± std over the seeds of committed result files, one column per group (file name less
-    its seed): the store's ``aggregate`` table (``aggregate.csv``/``.md`` in ``out_dir``) without
-    the store."""
-    results = read_result_files(patterns, merge)
+    its seed; single cv folds joined per seed first, :func:`combine_folds`): the store's
+    ``aggregate`` table (``aggregate.csv``/``.md`` in ``out_dir``) without the store."""
+    results = combine_folds(read_result_files(patterns, merge))
     if seeds is not None:
         results = [r for r in results if r["seed"] is None or r["seed"] in seeds]  # a run without a seed stays
         if not results:
@@ -362,7 +420,8 @@ def aggregate_files(patterns: list[str], out_dir: Path, seeds: list[int] | None 
         missing = sorted(set(seeds or []) - set(found))
         keys = [set(r["metrics"]) for r in members]
         uneven = set.union(*keys) - set.intersection(*keys)
-        print(f"[uloc] aggregate {group}: {len(members)} result file(s), seeds "
+        files = sum(len(r.get("folds") or [r]) for r in members)  # a joined cv counts its fold files
+        print(f"[uloc] aggregate {group}: {files} result file(s), seeds "
               + (",".join(map(str, found)) or "none")
               + (f"; MISSING seeds {','.join(map(str, missing))}" if missing else "")
               + (f"; {len(uneven)} metrics not in every file, e.g. {sorted(uneven)[0]}" if uneven else ""),

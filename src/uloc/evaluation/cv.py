@@ -9,12 +9,17 @@ given, into k contiguous groups of near-equal size (``numpy.array_split``'s rule
 checkpoints and the final stage, less what only says how the work is spread or shown (``n_jobs=``
 overrides, the ``reference`` columns, the MLflow experiment's name). Result files record it, and
 ``cv`` refuses fold runs whose hash differs from the recipe it runs.
+
+:func:`cv_metrics` turns the folds' held-out sequences into a seed's cv figures; ``cv`` uses it on
+its fold runs, and ``aggregate files=`` on the result files of single folds recorded apart (folds
+run on different machines, whose cv folder is gone).
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import math
 
 import numpy as np
 
@@ -22,6 +27,10 @@ from uloc.errors import ULocError
 
 #: overrides that change where or how fast the work runs, not what it computes
 NOT_COMPUTATION = ("n_jobs=",)
+#: the metrics of a fold's held-out sequence that a cv reports (those the run reported)
+COLUMNS = ("rmse", "rmse_cm", "rmse_G", "frac_uncovered", "rmse_covered", "rmse_uncovered")
+#: those a cv averages over its held-out sequences
+MEANS = ("rmse", "rmse_cm", "rmse_G")
 
 
 def make_folds(scheme, sequences: list[str]) -> list[dict[str, list[str]]]:
@@ -61,3 +70,27 @@ def recipe_hash(recipe: dict) -> str:
     """The first 16 hex digits of the SHA-256 of the recipe's computation (see the module doc)."""
     text = json.dumps(_computation(recipe), sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def n_folds(scheme, sequences: list[str]) -> int:
+    """How many folds ``scheme`` makes of ``sequences``."""
+    return len(sequences) if scheme == "loso" else int(scheme)
+
+
+def cv_metrics(per_sequence: dict[str, dict[str, float]]) -> dict[str, float]:
+    """A seed's cv metrics: ``per_sequence`` maps each held-out sequence to its metrics (named as
+    in ``COLUMNS``) in the fold that held it out. Out come ``test/<col>/<sequence>`` and, for
+    ``MEANS``, ``test/<col>`` (the mean over the held-out sequences, each weighing the same) and
+    ``test/<col>_max`` (the worst)."""
+    out: dict[str, float] = {}
+    for seq, values in per_sequence.items():
+        for col in COLUMNS:
+            value = values.get(col)
+            if value is not None and not math.isnan(float(value)):
+                out[f"test/{col}/{seq}"] = float(value)
+    for col in MEANS:
+        found = [out[f"test/{col}/{seq}"] for seq in per_sequence if f"test/{col}/{seq}" in out]
+        if found:
+            out[f"test/{col}"] = float(np.mean(found))
+            out[f"test/{col}_max"] = float(max(found))
+    return out

@@ -41,14 +41,12 @@ import pandas as pd
 from omegaconf import DictConfig, OmegaConf
 
 from uloc.errors import ULocError, read_json
-from uloc.evaluation.cv import make_folds, recipe_hash
+from uloc.evaluation.cv import COLUMNS, cv_metrics, make_folds, recipe_hash
 from uloc.tasks import builders, reporting, resources
 from uloc.tasks.run import ParentRun, _logger_choice, check_recipe, stage_data
 
 log = logging.getLogger("uloc")
 LAUNCHERS = ("basic", "joblib", "slurm")
-#: the metrics of a fold's held-out sequence shown in the table (those the run reported)
-COLUMNS = ("rmse", "rmse_cm", "rmse_G", "frac_uncovered", "rmse_covered", "rmse_uncovered")
 
 
 def _scheme(value):
@@ -151,17 +149,9 @@ def _gather(out: Path, digest: str, folds: list[dict], seeds: list[int]) -> pd.D
 
 def _seed_metrics(table: pd.DataFrame) -> dict[str, float]:
     """A seed's metrics: each sequence's from the fold that held it out, and the means over them."""
-    out: dict[str, float] = {}
-    for _, row in table.iterrows():
-        for col in COLUMNS:
-            if col in row and pd.notna(row[col]):
-                out[f"test/{col}/{row['sequence']}"] = float(row[col])
-    for col in ("rmse", "rmse_cm", "rmse_G"):
-        if col in table and table[col].notna().any():
-            out[f"test/{col}"] = float(table[col].mean())  # the mean over the held-out sequences
-            out[f"test/{col}_max"] = float(table[col].max())
-    out["cv/folds"] = float(table["fold"].nunique())
-    return out
+    per_sequence = {row["sequence"]: {c: row[c] for c in COLUMNS if c in row and pd.notna(row[c])}
+                    for _, row in table.iterrows()}
+    return {**cv_metrics(per_sequence), "cv/folds": float(table["fold"].nunique())}
 
 
 def _markdown(table: pd.DataFrame, name: str, scheme, digest: str) -> str:
