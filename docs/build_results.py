@@ -25,7 +25,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from uloc.evaluation.aggregate import GROUP_TAGS, read_result_files, seed_stats
+from uloc.evaluation.aggregate import GROUP_TAGS, combine_folds, read_result_files, seed_stats
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -291,16 +291,21 @@ def mcd_cv() -> str:
     """recipe=go cross-validated (leave one sequence out) per held-out sequence, beside the same
     recipe on the test split."""
     m, go = _first_seed("cv_go"), group("run_go")
-    head = ["held-out sequence", "GO, cv (paper metric)", "GO, cv (frame G)", "off the map", "GO, test split",
-            "paper GO"]
+    (best,) = combine_folds(read_result_files([str(ROOT / CV_BEST_FOLDS)]))  # the finished folds, seed 0
+    b = best["metrics"]
+    head = ["held-out sequence", "`mcd_best`, cv, seed 0", "GO, cv (paper metric)", "GO, cv (frame G)", "off the map",
+            "GO, test split", "paper GO"]
     rows = []
     for seq in MCD_ALL:
         off = m.get(f"test/frac_uncovered/{seq}", 0.0)
-        rows.append([seq, f"{m[f'test/rmse/{seq}']:.2f}", f"{m[f'test/rmse_G/{seq}']:.2f}", f"{100 * off:.0f} %",
+        rows.append([seq, f"{b[f'test/rmse/{seq}']:.2f}" if f"test/rmse/{seq}" in b else "not run",
+                     f"{m[f'test/rmse/{seq}']:.2f}", f"{m[f'test/rmse_G/{seq}']:.2f}", f"{100 * off:.0f} %",
                      go.cell(f"test/rmse/{seq}") if seq in MCD else "–",
                      f"{PAPER_MCD['GO'][seq]:.2f}" if seq in MCD else "–"])
-    rows.append(["**mean over the 11 folds** (worst)", f"**{m['test/rmse']:.2f}** ({m['test/rmse_max']:.2f})",
-                 f"{m['test/rmse_G']:.2f}", "–", "–", "–"])
+    done = len(best["folds"])
+    rows.append(["**mean over the folds** (worst)",
+                 f"**{b['test/rmse']:.2f}** ({b['test/rmse_max']:.2f})" + (f", {done} of 11" if done < 11 else ""),
+                 f"**{m['test/rmse']:.2f}** ({m['test/rmse_max']:.2f})", f"{m['test/rmse_G']:.2f}", "–", "–", "–"])
     return table(head, rows)
 
 
