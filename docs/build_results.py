@@ -311,7 +311,8 @@ def mcd_cv() -> str:
 
 #: the finished folds of ``cv recipe=mcd_best folds=loso seeds=[0]``, one result file each
 CV_BEST_FOLDS = "results/2026-12-2[0-9]/cv_mcd_best_fold*_seed0.json"
-#: ``recipe=<name>`` run on such a fold with that fold's learner (``+reuse.learner``), by fold
+#: ``recipe=<name>`` run on such a fold with that fold's learner (``+reuse.learner``), by fold, and
+#: that learner stage alone (``mcd_best_learner``)
 CV_SAME_LEARNER = "results/2026-12-2[0-9]/cv_{name}_fold*_seed0.json"
 
 
@@ -321,17 +322,18 @@ def _by_fold(pattern: str) -> dict[int, dict]:
 
 def mcd_cv_best() -> str:
     """The finished folds of the best recipe's cross-validation (seed 0), each beside recipe=go's
-    same fold and, where they ran, the batch recipe on GTSAM and the online recipe with the fold's
-    own learner."""
+    same fold and, where recorded, the fold's learner alone and the batch recipe on GTSAM and the
+    online recipe with that learner."""
     g = _first_seed("cv_go")
-    same = {name: _by_fold(CV_SAME_LEARNER.format(name=name)) for name in ("mcd_best_gtsam", "mcd_best_online")}
+    same = {name: _by_fold(CV_SAME_LEARNER.format(name=name))
+            for name in ("mcd_best_learner", "mcd_best_gtsam", "mcd_best_online")}
     rows = []
     for i, d in sorted(_by_fold(CV_BEST_FOLDS).items()):
         (seq,), m = d["fold"]["test"], d["metrics"]
         other = [f"{same[name][i]['metrics'][f'test/rmse/{seq}']:.2f}" if i in same[name] else "–" for name in same]
         rows.append([str(i), seq, f"{m[f'test/rmse/{seq}']:.2f}", f"{m[f'test/rmse_G/{seq}']:.2f}", *other,
                      f"{g[f'test/rmse/{seq}']:.2f}"])
-    return table(["fold", "held-out sequence", "`mcd_best`, cv, seed 0 (paper metric)", "(frame G)",
+    return table(["fold", "held-out sequence", "`mcd_best`, cv, seed 0 (paper metric)", "(frame G)", "its learner alone",
                   "`mcd_best_gtsam`, its learner", "`mcd_best_online`, its learner", "GO, cv"], rows, right_from=2)
 
 
