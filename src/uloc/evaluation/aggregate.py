@@ -25,7 +25,7 @@ from mlflow.entities import ViewType
 from omegaconf import DictConfig
 
 from uloc.errors import ULocError, read_json
-from uloc.evaluation.cv import COLUMNS, cv_metrics, n_folds
+from uloc.evaluation.cv import COLUMNS, cv_metrics, make_folds
 
 log = logging.getLogger("uloc")
 
@@ -358,13 +358,15 @@ def combine_folds(results: list[dict]) -> list[dict]:
         joined.setdefault((NAME_FOLD.sub("", r["group"]), r["seed"]), []).append(r)
     for (group, seed), members in joined.items():
         first, by_index = members[0], {}
+        scheme, sequences = _split(first)
         for r in members:
             if r["hash"] != first["hash"]:
                 raise ULocError(f"{r['path']}: recipe hash {r['hash']}, but {first['path']} has {first['hash']}: "
                                 "folds of different recipes are not combined")
-            if _split(r) != _split(first):
-                raise ULocError(f"{r['path']}: a fold of another split ({_split(r)[0]} over {list(_split(r)[1])}) "
-                                f"than {first['path']} ({_split(first)[0]} over {list(_split(first)[1])})")
+            other = _split(r)
+            if other != (scheme, sequences):
+                raise ULocError(f"{r['path']}: a fold of another split ({other[0]} over {list(other[1])}) "
+                                f"than {first['path']} ({scheme} over {list(sequences)})")
             index = int(r["fold"]["index"])
             if index in by_index:
                 raise ULocError(f"{r['path']}: fold {index} of {group}, seed {seed}, is also {by_index[index]['path']}; "
@@ -372,8 +374,7 @@ def combine_folds(results: list[dict]) -> list[dict]:
             by_index[index] = r
         per_sequence = {seq: {c: r["metrics"][f"test/{c}/{seq}"] for c in COLUMNS if f"test/{c}/{seq}" in r["metrics"]}
                         for r in members for seq in r["fold"]["test"]}
-        scheme, sequences = _split(first)
-        total = n_folds(scheme, list(sequences))
+        total = len(make_folds(scheme, list(sequences)))
         missing = sorted(set(range(total)) - set(by_index))
         name = group if not missing else f"{group} ({len(by_index)} of {total} folds)"
         print(f"[uloc] aggregate {group}: seed {seed} joins folds {','.join(map(str, sorted(by_index)))} of {total} "

@@ -72,11 +72,6 @@ def recipe_hash(recipe: dict) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def n_folds(scheme, sequences: list[str]) -> int:
-    """How many folds ``scheme`` makes of ``sequences``."""
-    return len(sequences) if scheme == "loso" else int(scheme)
-
-
 def cv_metrics(per_sequence: dict[str, dict[str, float]]) -> dict[str, float]:
     """A seed's cv metrics: ``per_sequence`` maps each held-out sequence to its metrics (named as
     in ``COLUMNS``) in the fold that held it out. Out come ``test/<col>/<sequence>`` and, for
