@@ -60,7 +60,7 @@ def main(argv=None) -> int:
         for i in range(args.passes * 2):
             name = ("other", "this")[(i + i // 2) % 2]  # other, this, this, other, other, this, ...
             localizer.OnlineGO = (other if name == "other" else this).OnlineGO
-            out, _, latency = localizer.run_file(loc, dm, seq)
+            out, _, latency, _ = localizer.run_file(loc, dm, seq)
             ms = 1000 * latency[loc.layout.seq_len:]
             passes[name].append((float(np.median(ms)), float(np.percentile(ms, 99))))
             estimates.setdefault(name, out)

@@ -104,7 +104,7 @@ def _online(rows: int, ckpt: str) -> dict:
 
     def timed(suffix: str) -> list[dict]:
         """One pass over the rows: its per-row latency (after the first window) under ``suffix``."""
-        _, health, latency = localizer.run_file(loc, dm, seq)
+        _, health, latency, _ = localizer.run_file(loc, dm, seq)
         ms = 1000 * latency[loc.layout.seq_len:]
         result.update({f"online_ms_median{suffix}": round(float(np.median(ms)), 3),
                        f"online_ms_p99{suffix}": round(float(np.percentile(ms, 99)), 3), "online_rows": len(ms)})

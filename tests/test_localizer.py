@@ -64,6 +64,31 @@ def test_bundle_round_trip_without_the_training_data(exported, tmp_path):
 
 
 @pytest.mark.xdist_group("localizer")
+def test_predict_writes_the_fixed_lag_estimate_beside_the_causal_one(exported, tmp_path):
+    """go.online_smooth_lag=10 in the recipe's geometry stage: predict writes smooth_* columns
+    (each row's estimate 10 rows later) beside pred_*, which stay the causal estimates of a run
+    without the option, and prints the RMSE of both."""
+    where, data, recipe = exported
+    csv = data / "slamprior" / "sim_test_1_packed.csv"
+    lagged = [o for o in recipe if not o.startswith("recipe.stages.geometry.extra=")]
+    extra = [o for o in TINY_SIM if o.startswith("data.")] + ["go.online_smooth_lag=10"]
+    lagged.append("recipe.stages.geometry.extra=" + json.dumps(extra))
+    runs = {}
+    for name, options in (("causal", recipe), ("lagged", lagged)):
+        res = run_cli_here(["predict", *options, f"input={csv}", f"out={name}.csv"], tmp_path)
+        assert res.returncode == 0, res.stderr[-3000:]
+        runs[name] = (pd.read_csv(tmp_path / f"{name}.csv"), res.stdout)
+    (causal, _), (lag, out) = runs["causal"], runs["lagged"]
+    pred = [c for c in causal.columns if c.startswith("pred_")]
+    smooth = [c.replace("pred_", "smooth_") for c in pred]
+    assert not any(c.startswith("smooth_") for c in causal.columns) and set(smooth) <= set(lag.columns)
+    np.testing.assert_array_equal(causal[pred].to_numpy(), lag[pred].to_numpy())
+    assert np.isfinite(lag[smooth].to_numpy()).all()
+    assert np.abs(lag[smooth].to_numpy() - lag[pred].to_numpy()).max() > 1e-3
+    assert "10 rows late (go.online_smooth_lag)" in out
+
+
+@pytest.mark.xdist_group("localizer")
 def test_a_bundle_refuses_another_layout_and_a_broken_folder(exported, tmp_path):
     where, data, _ = exported
     shutil.copytree(where / "bundle", tmp_path / "bundle")  # this test breaks its copy

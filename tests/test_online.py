@@ -13,6 +13,7 @@ from uloc.baselines import gtsam_backend
 from uloc.baselines.go import GOConfig, GOProblem, GroundMap, path_directions
 from uloc.baselines.online import OnlineGO, solve_online
 from uloc.baselines.ranging import PlaceModel
+from uloc.errors import OptionError
 
 pytestmark = pytest.mark.skipif(not gtsam_backend.available(), reason="gtsam not installed")
 CFG = GOConfig.plain(sigma_speed=0.5, outlier_gate=10.0, motion_dt="time", mode="online")
@@ -53,6 +54,27 @@ def test_online_recovers_after_a_wrong_start():
     est = np.stack([online.update(t[i], wrong[i], learned[i] if i < 40 else None) for i in range(len(t))])
     assert np.linalg.norm(est[:40].mean(1) - pos[:40].mean(1), axis=1).mean() > 10  # it did start wrong
     assert rmse_mid(est[200:], pos[200:]) < 0.5
+
+
+def test_a_fixed_lag_estimate_refines_the_causal_one_and_waits_only_its_lag():
+    """go.online_smooth_lag=20: each row's estimate 20 rows later, refined by them, is better than
+    the causal one on noisy ranges, and rows after i + 20 do not change row i's; a lag beyond the
+    smoother's window (online_lag 2 s: 40 rows here) leaves the rows their causal estimates."""
+    _, anchors, t, pos, ranges = simulate(rows=400, seed=3)
+    noisy = np.where(ranges > 0, ranges + np.random.default_rng(1).normal(0, 0.3, ranges.shape), 0)
+    causal, _ = solve_online(GOProblem(t, noisy, anchors), CFG)
+    late, _ = solve_online(GOProblem(t, noisy, anchors), replace_cfg(online_smooth_lag=20))
+    assert rmse_mid(late, pos) < 0.7 * rmse_mid(causal, pos)
+    later = noisy.copy()
+    later[200:] = np.where(later[200:] > 0, later[200:] + 5.0, 0)
+    changed, _ = solve_online(GOProblem(t, later, anchors), replace_cfg(online_smooth_lag=20))
+    np.testing.assert_array_equal(late[:180], changed[:180])
+    assert np.abs(late[180:200] - changed[180:200]).max() > 0.01  # (rows i + 20 >= 200 did see them)
+    beyond, _ = solve_online(GOProblem(t, noisy, anchors), replace_cfg(online_smooth_lag=60))
+    np.testing.assert_array_equal(beyond[:-60], causal[:-60])
+    for bad, match in [(0, "a number of rows >= 1"), (200, "fewer rows than go.online_keep")]:
+        with pytest.raises(OptionError, match=match):
+            replace_cfg(online_smooth_lag=bad).check()
 
 
 def replace_cfg(**kw):

@@ -59,6 +59,10 @@ class GOConfig:
     # motion there, where a moving vehicle's track would otherwise be held back)
     online_speed_prior: str = _DEFAULTS["online_speed_prior"]
     online_keep: int = _DEFAULTS["online_keep"]
+    # online: the output is each row's estimate online_smooth_lag rows later (the fixed-lag smoother's
+    # refined estimate, that many rows of latency; None: each row's own, causal). A row that has left
+    # the smoother by then (older than online_lag s) or whose track was restarted keeps its own
+    online_smooth_lag: int | None = _DEFAULTS["online_smooth_lag"]
     # online: the jump check's reference, the track's prediction plus the learner's running offset
     # from it ("track"), or the median of the learner's own last online_jump_rows rows, whose
     # tolerance grows by online_jump_speed m/s with the time since their median row ("learner")
@@ -255,6 +259,9 @@ class GOConfig:
         real("online_reset", what="a time in seconds > 0")
         real("online_lost", optional=True, what="a distance in metres > 0")
         count("online_keep", 3, "a number of rows >= 3")
+        count("online_smooth_lag", 1, "a number of rows >= 1", optional=True)
+        if self.online_smooth_lag is not None and self.online_smooth_lag >= self.online_keep:
+            bad("online_smooth_lag", f"fewer rows than go.online_keep ({self.online_keep}), the estimates kept")
         real("online_map_start", optional=True, what="a time in seconds > 0")
         count("online_map_start_rows", 3, "a number of rows >= 3")
         if self.online_map_start is not None and self.map_start is None:

@@ -485,34 +485,76 @@ class OnlineGO:
             return self._bias.copy()
 
     def smoothed(self, lag: int) -> np.ndarray | None:
-        """The current estimate of the row ``lag`` rows back (None if it left the smoother)."""
+        """The current estimate of the row ``lag`` rows back (None if it left the smoother, older
+        than ``go.online_lag`` s, or belongs to an earlier track)."""
         if lag >= len(self._history) or not self._track:
             return None
         row = self._history[-1 - lag][0]
-        if row not in self._track:
+        if row < self._track[0]:  # before the current track (its rows ascend; a restart clears them)
             return None
         try:
             return np.stack([self.smoother.calculateEstimatePoint3(key(row * self.n + k)) for k in range(self.n)])
-        except RuntimeError:
+        except (RuntimeError, IndexError):  # (GTSAM: a key marginalized out is not in the estimate)
             return None
+
+
+class FixedLag:
+    """Each row's estimate ``lag`` rows later (``go.online_smooth_lag``): after row i's update,
+    :meth:`after` takes row i - lag's estimate from the smoother (:meth:`OnlineGO.smoothed`);
+    :meth:`finish` takes the last rows' from the final smoother and returns them all, NaN at the
+    rows without one (they had left the smoother, or their track was restarted): those keep their
+    causal estimate."""
+
+    def __init__(self, rows: int, n_tags: int, lag: int):
+        self.lag = int(lag)
+        self.out = np.full((rows, n_tags, 3), np.nan)
+
+    def after(self, i: int, online: OnlineGO) -> None:
+        if i >= self.lag:
+            late = online.smoothed(self.lag)
+            if late is not None:
+                self.out[i - self.lag] = late
+
+    def finish(self, online: OnlineGO) -> np.ndarray:
+        T = len(self.out)
+        for k in range(min(self.lag, T)):  # the last rows: as late as they come
+            late = online.smoothed(k)
+            if late is not None:
+                self.out[T - 1 - k] = late
+        missing = int((~np.isfinite(self.out).all(axis=(1, 2))).sum())
+        if missing:
+            log.info("online GO: %d of %d rows keep their causal estimate (no smoothed one %d rows later: "
+                     "older than go.online_lag, or a restart between)", missing, T, self.lag)
+        return self.out.copy()
+
+
+def fill(late: np.ndarray, causal: np.ndarray) -> np.ndarray:
+    """``late`` (FixedLag's rows) where it has a row, else ``causal``."""
+    return np.where(np.isfinite(late).all(axis=(-2, -1), keepdims=True), late, causal)
 
 
 def solve_online(problem, cfg, progress=None, place=None) -> tuple[np.ndarray, tuple[int, int]]:
     """A whole sequence row by row through :class:`OnlineGO` (T, tags, 3): each row's causal
-    estimate, as a deployed localizer would have given it; with a place model, also (heard ranges
-    given a place sigma, heard ranges)."""
+    estimate, as a deployed localizer would have given it (with ``go.online_smooth_lag``, each
+    row's estimate that many rows later: :class:`FixedLag`); with a place model, also (heard
+    ranges given a place sigma, heard ranges)."""
     T, n = problem.ranges.shape[:2]
     dt = np.diff(problem.t)
     online = OnlineGO(problem.anchors, cfg, n, problem.scale, problem.offset, problem.ground,
                       float(np.median(dt)) if len(dt) else 0.05, place)
     out = np.empty((T, n, 3))
+    late = FixedLag(T, n, cfg.online_smooth_lag) if cfg.online_smooth_lag else None
     every = max(T // 100, 1)
     for i in range(T):
         learned = None if problem.learned is None else problem.learned[i]
         rel = None if problem.rel_sigma is None else problem.rel_sigma[i]
         out[i] = online.update(float(problem.t[i]), problem.ranges[i], learned, rel)
+        if late is not None:
+            late.after(i, online)
         if progress is not None and (i + 1) % every == 0:
             progress((i + 1) // every, (T + every - 1) // every)
+    if late is not None:
+        out = fill(late.finish(online), out)
     if online.restarts:
         log.info("online GO: %d restart(s) over %d rows%s", online.restarts, T,
                  f", {online.map_starts} of them by the online map start" if online.map_starts else "")

@@ -34,6 +34,9 @@ go:
                       # then on the test split seed 0 went from 1.45/7.73/10.99/2.14 to 1.79/8.29/12.60/4.27 m
                       # (docs/experiments.md, 2026-12-21, last)
   online_keep: 200    # rows of estimates kept for smoothed(lag) (online)
+  online_smooth_lag: null  # rows: the output is each row's estimate this many rows later, refined by the rows since
+                      # (a fixed-lag smoothed estimate, this many rows of latency; null: causal, each row's own).
+                      # Rows older than online_lag s have left the smoother and keep their own (online)
   online_jump: track  # track | learner: online, a learner row is a jump (no prior there) where it lies farther
                       # than learned_jump m from the track's prediction plus the learner's running offset from
                       # the track (track), or from the median of its own last online_jump_rows rows plus

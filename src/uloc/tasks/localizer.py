@@ -34,7 +34,7 @@ import yaml
 from omegaconf import OmegaConf
 
 from uloc.baselines.go import GOConfig, GroundMap
-from uloc.baselines.online import OnlineGO
+from uloc.baselines.online import FixedLag, OnlineGO, fill
 from uloc.baselines.ranging import PlaceModel, RangeModel
 from uloc.errors import ULocError
 from uloc.evaluation.site import Site
@@ -313,7 +313,9 @@ def check_file(loc: Localizer, seq, path) -> None:
 
 def run_file(loc: Localizer, dm, seq, progress=None):
     """Every row of ``seq`` through ``loc`` (reset first): positions (T, tags, 3) in the labels'
-    frame, the health records and each row's latency (s)."""
+    frame, the health records, each row's latency (s) and, with ``go.online_smooth_lag``, each
+    row's estimate that many rows later in the labels' frame (its causal one where the smoother
+    had none; None without the option)."""
     loc.reset()
     tags = list(loc.layout.tag_index)
     x = dm._features(seq).astype(np.float32)
@@ -321,11 +323,16 @@ def run_file(loc: Localizer, dm, seq, progress=None):
     power = None if seq.power is None else seq.power[:, tags]
     out = np.empty((len(seq), len(tags), 3))
     health, latency = [], np.empty(len(seq))
+    lag = loc.go_cfg.online_smooth_lag
+    late = FixedLag(len(seq), len(tags), lag) if lag else None
     for i in range(len(seq)):
         t0 = time.perf_counter()
         out[i], h = loc.step(seq.t[i], x[i], ranges[i], None if power is None else power[i])
+        if late is not None:  # (inside the latency: a deployed smoother reads it at every row)
+            late.after(i, loc.online)
         latency[i] = time.perf_counter() - t0
         health.append(h)
         if progress is not None:
             progress(i)
-    return out, health, latency
+    smoothed = None if late is None else fill(loc._to_label(late.finish(loc.online)), out)
+    return out, health, latency, smoothed

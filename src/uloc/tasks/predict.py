@@ -168,13 +168,16 @@ def _predict_localizer(cfg: DictConfig) -> tuple[dict[str, float], dict]:
     if cfg.get("stream_compile"):  # after the checks: a wrong file or site fails before the compile
         loc.compile_learner()
     with tqdm(total=len(seq), desc=path.name, unit="row", leave=False) as bar:
-        pos, health, latency = localizer.run_file(loc, dm, seq, progress=lambda i: bar.update(1))
+        pos, health, latency, smoothed = localizer.run_file(loc, dm, seq, progress=lambda i: bar.update(1))
     n = pos.shape[1]
-    flat = pos.reshape(len(seq), -1)
     frame = {"t": seq.t}
-    frame.update({f"pred_pt{k}{ax}": flat[:, 3 * k + j] for k in range(n) for j, ax in enumerate("xyz")})
-    if n > 1:
-        frame.update({f"pred_mid{ax}": pos[:, :, j].mean(1) for j, ax in enumerate("xyz")})
+    for name, P in (("pred", pos), ("smooth", smoothed)):  # smooth_*: go.online_smooth_lag rows late
+        if P is None:
+            continue
+        flat = P.reshape(len(seq), -1)
+        frame.update({f"{name}_pt{k}{ax}": flat[:, 3 * k + j] for k in range(n) for j, ax in enumerate("xyz")})
+        if n > 1:
+            frame.update({f"{name}_mid{ax}": P[:, :, j].mean(1) for j, ax in enumerate("xyz")})
     for key in ("anchors_heard", "source", "restarted"):
         frame[key] = [h[key] for h in health]
     frame["flagged"] = [AnchorMonitor.describe(h["flagged"]) for h in health]  # e.g. 3:bias+0.98;7:dead
@@ -205,4 +208,8 @@ def _predict_localizer(cfg: DictConfig) -> tuple[dict[str, float], dict]:
         err = pos.mean(1) - labels.mean(1)
         metrics["predict/rmse"] = scoring.rmse(err)
         print(f"[uloc] RMSE against the file's labels ({len(seq):,} rows, tag midpoint): {metrics['predict/rmse']:.3f} m")
+        if smoothed is not None:
+            metrics["predict/rmse_smoothed"] = scoring.rmse(smoothed.mean(1) - labels.mean(1))
+            print(f"[uloc] the same, {loc.go_cfg.online_smooth_lag} rows late (go.online_smooth_lag): "
+                  f"{metrics['predict/rmse_smoothed']:.3f} m")
     return metrics, {"predictions": out, "localizer": loc}
