@@ -2,7 +2,7 @@
 
     ULOC_DATA_DIR=../shared/data python benchmarks/recipe_speed.py --learned <predictions.csv>
         --ckpt <learner.ckpt> [--json] [--skip-scipy] [--screen] [--ceres] [--recipe <name> ...]
-        [--online-only | --skip-online] [--rows 2000] [--n-jobs 2]
+        [--variant <label>=<overrides> ...] [--online-only | --skip-online] [--rows 2000] [--n-jobs 2]
 
 * offline: GO of ``recipe=mcd_best`` (its geometry stage's overrides, read from the recipe: power
   and place range models, motion priors per second, stitched windows), the learned prior from
@@ -15,7 +15,9 @@
   with ``--ceres``, also GTSAM with ``go.gtsam_damping=ceres`` (``offline_s_gtsam_ceres``, and
   ``offline_s_gtsam_screen_ceres`` with both flags); with ``--recipe <name>`` (repeatable), also
   the geometry stage of that packaged recipe as its config has it (``offline_s_<name>``, e.g.
-  ``--recipe mcd_best_gtsam``), with the same learned prior;
+  ``--recipe mcd_best_gtsam``), with the same learned prior; with ``--variant <label>=<overrides>``
+  (repeatable), also the first ``--recipe``'s stage with those overrides (``offline_s_<label>``),
+  e.g. ``--variant 'tol5=go.gtsam_tol=1e-5'`` times a recipe's option against the recipe in one run;
 * online: the localizer of ``recipe=mcd_best_online`` (:mod:`uloc.tasks.localizer`: the learner
   from ``--ckpt`` and GO online, as ``predict recipe=mcd_best_online --stream`` runs it) over the
   first ``--rows`` rows of ntu_day_02 on one thread: the per-row latency (median, p99), the
@@ -62,14 +64,18 @@ def recipe_geometry(name: str) -> list[str]:
 def _geometry(name: str, learned: str | None, out: Path, n_jobs: int) -> tuple[float, dict]:
     """The offline stage as ``name``: scipy, or gtsam with the suffixes ``_screen``
     (``go.map_start_screen=true``) and ``_ceres`` (``go.gtsam_damping=ceres``), or ``recipe:<name>``
-    (that recipe's geometry stage)."""
+    (that recipe's geometry stage), or ``variant:<label>:<recipe>:<overrides>`` (that stage with
+    the overrides, space-separated, after its own)."""
     from hydra import compose, initialize_config_module
 
     from uloc.tasks.baseline import baseline
 
-    run = [f"n_jobs={n_jobs}", "logger=none", f"paths.output_dir={out / name.replace(':', '_')}"]
+    run = [f"n_jobs={n_jobs}", "logger=none", f"paths.output_dir={out / name.split(':')[1 if ':' in name else 0]}"]
     if name.startswith("recipe:"):
         overrides = [*recipe_geometry(name.split(":", 1)[1]), *run]
+    elif name.startswith("variant:"):  # variant:<label>:<recipe>:<override> ...
+        _, _, recipe, extra = name.split(":", 3)
+        overrides = [*recipe_geometry(recipe), *extra.split(), *run]
     else:
         overrides = [*recipe_geometry("mcd_best"), f"go.backend={name.split('_')[0]}", *run]
         if "_screen" in name:
@@ -161,6 +167,9 @@ def main(argv=None) -> int:
                     help="also GTSAM with its Ceres-style damping (go.gtsam_damping=ceres)")
     ap.add_argument("--recipe", action="append", default=[], metavar="NAME",
                     help="also the geometry stage of this packaged recipe, e.g. mcd_best_gtsam (repeatable)")
+    ap.add_argument("--variant", action="append", default=[], metavar="LABEL=OVERRIDES",
+                    help="also the first --recipe's geometry stage with these overrides (space-separated), "
+                         "timed as offline_s_<LABEL>, e.g. --variant 'tol5=go.gtsam_tol=1e-5'")
     ap.add_argument("--skip-online", action="store_true", help="only the offline stages (no --ckpt needed)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
@@ -174,6 +183,12 @@ def main(argv=None) -> int:
         ap.error("--ckpt <the learner's checkpoint> is needed for the online latency (learner included)")
     for name in args.recipe:
         recipe_geometry(name)  # a wrong name stops here, not after minutes of the other stages
+    variants = []
+    for spec in args.variant:
+        label, _, extra = spec.partition("=")
+        if not args.recipe or not label or not extra or ":" in label:
+            ap.error(f"--variant {spec}: expected LABEL=OVERRIDES after a --recipe")
+        variants.append(f"variant:{label}:{args.recipe[0]}:{extra}")
     os.environ.setdefault("ULOC_NUM_THREADS", "1")
     out = Path("/tmp/uloc-recipe-speed")
     result = {"machine": machine(), "learned_prior": bool(args.learned)}
@@ -182,10 +197,10 @@ def main(argv=None) -> int:
     with contextlib.redirect_stdout(sys.stderr):  # the tasks' own tables: stdout keeps the result alone
         gtsam = ["gtsam", *(["gtsam_screen"] if args.screen else [])]
         gtsam += [f"{g}_ceres" for g in gtsam] if args.ceres else []
-        stages = (*gtsam, *(f"recipe:{r}" for r in args.recipe), *(() if args.skip_scipy else ("scipy",)))
+        stages = (*gtsam, *(f"recipe:{r}" for r in args.recipe), *variants, *(() if args.skip_scipy else ("scipy",)))
         for name in () if args.online_only else stages:
             seconds, rmse = _geometry(name, args.learned, out, args.n_jobs)
-            label = name.split(":", 1)[-1]
+            label = name.split(":")[1] if ":" in name else name
             result[f"offline_s_{label}"] = round(seconds, 1)
             result[f"rmse_{label}"] = rmse
         if not args.skip_online:

@@ -61,8 +61,11 @@ GROUPS = {
     # the learners fitted again for the online recipe (+reuse.learner; theirs of run_best are gone)
     "run_best_paired": (["results/2026-12-21/mcd_best_seed[0-9].json", "results/2026-12-21/mcd_best_refit_seed*.json"],
                         {"mcd_best_paired": ["mcd_best", "mcd_best_refit"]}),
-    # recipe=mcd_best_gtsam (the batch recipe's GO on GTSAM) on the same learners as run_best_paired
-    "run_gtsam": (["results/2026-12-21/mcd_best_gtsam_seed*.json"], None),
+    # recipe=mcd_best_gtsam (the batch recipe's GO on GTSAM) on the same learners as run_best_paired, as the
+    # recipe was until 2026-12-25 (go.gtsam_tol at its default 1e-5; the files record that recipe)
+    "run_gtsam_tol5": (["results/2026-12-21/mcd_best_gtsam_seed*.json"], None),
+    # recipe=mcd_best_gtsam as committed (go.gtsam_tol=1e-4), seed 0 with a learner fitted again
+    "run_gtsam": (["results/2026-12-25/mcd_best_gtsam_seed*.json"], None),
     # recipe=mcd_best_online before the online map start (its learners, seeds 0 and 1, are gone)
     "run_online_before": (["results/2026-12-21/mcd_best_online_fixed_seed*.json"], None),
     "cv_go": (["results/2026-12-21/cv_go_seed*.json"], None),
@@ -264,12 +267,13 @@ def mcd_online() -> str:
 
 
 def mcd_gtsam() -> str:
-    """recipe=mcd_best_gtsam over its seeds beside recipe=mcd_best (scipy) on the same learners:
+    """recipe=mcd_best_gtsam (as it was until 2026-12-25: go.gtsam_tol 1e-5) over its seeds beside
+    recipe=mcd_best (scipy) on the same learners:
     the mean, each seed's value, and the worst seed's GTSAM/scipy ratio."""
-    gt, run = group("run_gtsam"), group("run_best_paired")
+    gt, run = group("run_gtsam_tol5"), group("run_best_paired")
     seeds = [s for s in gt.seeds if s in run.per_seed]
     label = _seeds_text(seeds)
-    head = ["sequence", f"GTSAM (`mcd_best_gtsam`), {label}", "per seed", f"scipy (`mcd_best`), {label}",
+    head = ["sequence", f"GTSAM (`mcd_best_gtsam`, `go.gtsam_tol=1e-5`), {label}", "per seed", f"scipy (`mcd_best`), {label}",
             "per seed", "GTSAM ÷ scipy, worst seed", "paper ULOC"]
     rows = []
     for seq in MCD:

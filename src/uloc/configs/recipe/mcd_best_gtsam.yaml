@@ -10,8 +10,9 @@
 # RMSE; with them alone, over seeds 0-4, the recipe was worse than scipy on ntu_night_04 (1.50
 # against 1.36 m; on seed 3 the damping's doing, traced on the test output: docs/experiments.md),
 # and the last two were added after that. With all four it is better than scipy on ntu_night_04
-# and ntu_night_13 and worse on ntu_day_02 and ntu_day_10 (docs/results.md). Everything else is
-# mcd_best's.
+# and ntu_night_13 and worse on ntu_day_02 and ntu_day_10 (docs/results.md). A fifth, its rounds
+# stopped at a 1e-4 relative cost change (go.gtsam_tol), was decided on cv folds 4 and 6 by the
+# same 1 % rule. Everything else is mcd_best's.
 #   python -m uloc run recipe=mcd_best_gtsam seed=0
 #   python -m uloc run recipe=mcd_best_gtsam seed=0 +reuse.learner=<a mcd_best run>/learner
 name: mcd_best_gtsam
@@ -46,6 +47,9 @@ stages:
       - go.gtsam_damping=ceres      # GTSAM's Ceres-style damping (fewer linear solves per window)
       - go.place_start=previous     # the place pass from the first pass's solution, no second map start
       - go.place_first=quick        # that first pass: one robust and one gate round per window
+      - go.gtsam_tol=1.0e-4         # a round stops when the cost falls by < 0.01 %: on cv folds 4 and 6
+                                    # 0.9107 / 0.8181 m against 0.9097 / 0.8176 m at 1e-5, in ~30 % less
+                                    # time (docs/experiments.md, 2026-12-25, last)
       # baseline.yaml's GO defaults hold the rest: the learned prior (sigma 0.1 m, Huber 1 sigma,
       # only where no tag hears more than 2 anchors, without the learner's jumps of > 20 m), the
       # height and speed priors, the outlier gate and the map start
