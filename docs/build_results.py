@@ -341,6 +341,30 @@ def mcd_cv_best() -> str:
                   "`mcd_best_gtsam`, its learner", "`mcd_best_online`, its learner", "GO, cv"], rows, right_from=2)
 
 
+#: the best recipe's cv folds of any seed (one file per fold and seed), and the same-learner runs
+CV_BEST_ANY = "results/2026-12-2[0-9]/cv_{name}_fold*_seed{seed}.json"
+CV_SEEDS = (0, 1, 2)
+
+
+def mcd_cv_seeds() -> str:
+    """The best recipe's cv folds over seeds 0-2 (each cell "seed 0 / seed 1 / seed 2", "–" where
+    that fold and seed has not run), beside each fold's learner alone and the online recipe on it."""
+    names = ("mcd_best", "mcd_best_learner", "mcd_best_online")
+    runs = {(n, s): _by_fold(CV_BEST_ANY.format(name=n, seed=s)) for n in names for s in CV_SEEDS}
+    folds = sorted({i for (n, _), by in runs.items() if n == "mcd_best" for i in by})
+    rows = []
+    for i in folds:
+        seq = next(by[i]["fold"]["test"][0] for (n, _), by in runs.items() if i in by)
+        cells = [" / ".join(f"{runs[n, s][i]['metrics'][f'test/rmse/{seq}']:.2f}" if i in runs[n, s] else "–"
+                            for s in CV_SEEDS) for n in names]
+        rows.append([str(i), seq, *cells])
+    done = [len(runs["mcd_best", s]) for s in CV_SEEDS]
+    label = " / ".join(map(str, CV_SEEDS))
+    return table(["fold", "held-out sequence", f"`mcd_best`, cv, seeds {label}", f"its learner alone, seeds {label}",
+                  f"`mcd_best_online`, its learner, seeds {label}"], rows, right_from=2) + (
+        f"\n\nFolds run per seed: {' / '.join(map(str, done))} of 11.")
+
+
 def mcd_calibrated() -> str:
     """recipe=mcd_best_calibrated per seed beside recipe=mcd_best's same seeds (and the ratio)."""
     cal, run = group("calibrated"), group("run_best")
@@ -524,7 +548,7 @@ BLOCKS = {
                   "mcd-cv": mcd_cv},
     "docs/results.md": {"mcd-main": mcd_main, "mcd-best-seeds": mcd_best_seeds, "mcd-run": mcd_run_seeds,
                         "mcd-steps": mcd_steps, "mcd-online": mcd_online, "mcd-gtsam": mcd_gtsam,
-                        "mcd-calibrated": mcd_calibrated, "mcd-cv-best": mcd_cv_best,
+                        "mcd-calibrated": mcd_calibrated, "mcd-cv-best": mcd_cv_best, "mcd-cv-seeds": mcd_cv_seeds,
                         "mcd-robustness": mcd_robustness, "mcd-robust-online": mcd_robust_online,
                         "mcd-robustness-faults": mcd_robustness_faults, "mcd-robustness-gtsam": mcd_robustness_gtsam,
                         "mcd-robustness-online-gate": mcd_robustness_online_gate,
