@@ -65,7 +65,7 @@ GROUPS = {
     # recipe was until 2026-12-25 (go.gtsam_tol at its default 1e-5; the files record that recipe)
     "run_gtsam_tol5": (["results/2026-12-21/mcd_best_gtsam_seed*.json"], None),
     # recipe=mcd_best_gtsam as committed (go.gtsam_tol=1e-4), seed 0 with a learner fitted again
-    "run_gtsam": (["results/2026-12-25/mcd_best_gtsam_seed*.json"], None),
+    "run_gtsam": (["results/2026-12-25/mcd_best_gtsam_refit_seed*.json"], None),
     # recipe=mcd_best_online before the online map start (its learners, seeds 0 and 1, are gone)
     "run_online_before": (["results/2026-12-21/mcd_best_online_fixed_seed*.json"], None),
     "cv_go": (["results/2026-12-21/cv_go_seed*.json"], None),
