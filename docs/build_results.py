@@ -313,11 +313,14 @@ def mcd_cv() -> str:
     return table(head, rows)
 
 
-#: the finished folds of ``cv recipe=mcd_best folds=loso seeds=[0]``, one result file each
-CV_BEST_FOLDS = "results/2026-12-2[0-9]/cv_mcd_best_fold*_seed0.json"
-#: ``recipe=<name>`` run on such a fold with that fold's learner (``+reuse.learner``), by fold, and
-#: that learner stage alone (``mcd_best_learner``)
-CV_SAME_LEARNER = "results/2026-12-2[0-9]/cv_{name}_fold*_seed0.json"
+#: one result file per cv fold and seed: the folds of ``cv recipe=mcd_best folds=loso`` (name
+#: ``mcd_best``), ``recipe=<name>`` run on such a fold with that fold's learner (``+reuse.learner``)
+#: and that learner stage alone (``mcd_best_learner``)
+CV_BEST_ANY = "results/2026-12-2[0-9]/cv_{name}_fold*_seed{seed}.json"
+CV_SEEDS = (0, 1, 2)
+#: the finished folds of seed 0, and the same-learner runs of seed 0 by name
+CV_BEST_FOLDS = CV_BEST_ANY.format(name="mcd_best", seed=0)
+CV_SAME_LEARNER = CV_BEST_ANY.format(name="{name}", seed=0)
 
 
 def _by_fold(pattern: str) -> dict[int, dict]:
@@ -339,11 +342,6 @@ def mcd_cv_best() -> str:
                      f"{g[f'test/rmse/{seq}']:.2f}"])
     return table(["fold", "held-out sequence", "`mcd_best`, cv, seed 0 (paper metric)", "(frame G)", "its learner alone",
                   "`mcd_best_gtsam`, its learner", "`mcd_best_online`, its learner", "GO, cv"], rows, right_from=2)
-
-
-#: the best recipe's cv folds of any seed (one file per fold and seed), and the same-learner runs
-CV_BEST_ANY = "results/2026-12-2[0-9]/cv_{name}_fold*_seed{seed}.json"
-CV_SEEDS = (0, 1, 2)
 
 
 def mcd_cv_seeds() -> str:
