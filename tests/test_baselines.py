@@ -470,6 +470,39 @@ def test_learned_check_picks_the_side_of_a_three_anchor_mirror_the_learner_is_on
             GOConfig.plain(**{**kw, "learned_check_anchors": 3, **bad}).check()
 
 
+def test_learned_agree_keeps_a_learner_that_contradicts_the_ranges_out():
+    """Two anchors heard (the learned prior's steps): a learner 40 m off the truth pulls GO away
+    from the ranges it contradicts; with ``learned_agree=5`` its prior is off wherever it misses
+    the heard ranges by a median of more than 5 m (GO as without a learner), and a learner near
+    the truth still acts (both back ends)."""
+    from uloc.baselines.factors import learned_steps
+
+    anchors = np.array([[0.0, 0, 5], [100, 0, 5], [50, 100, 8]])
+    t = np.arange(200) * 0.05
+    truth = np.zeros((200, 1, 3))
+    truth[:, 0, 0], truth[:, 0, 1] = 40 + 2.0 * t, 30.0
+    ranges = np.linalg.norm(truth[:, :, None] - anchors[None, None], axis=-1)
+    ranges[:, :, 2] = 0.0  # anchors 0 and 1 heard
+    far = truth + np.array([0.0, 40.0, 0.0])
+    near = truth + np.random.default_rng(1).normal(0, 0.5, truth.shape)
+    kw = dict(outlier_gate=10.0, sigma_learned=0.1, learned_max_anchors=2, sigma_height=0.5, window=200, overlap=50)
+    ground = GroundMap(truth[:, 0])
+    cfg = GOConfig.plain(**kw, learned_agree=5.0)
+    problem = GOProblem(t, ranges, anchors, learned=far, ground=ground)
+    assert not learned_steps(problem.window(0, 200, cfg, None), cfg).any()
+    assert learned_steps(replace(problem, learned=near).window(0, 200, cfg, None), cfg).all()
+    err = lambda X: float(np.median(np.linalg.norm(X[:, 0, :2] - truth[:, 0, :2], axis=1)))  # noqa: E731
+    for backend in ("scipy", "gtsam"):
+        go = lambda learned, backend=backend, **more: graph_optimize(  # noqa: E731
+            t, ranges, anchors, truth, cfg=GOConfig.plain(backend=backend, **{**kw, **more}), learned=learned,
+            ground=ground)
+        assert err(go(far)) > 5.0, err(go(far))
+        np.testing.assert_allclose(go(far, learned_agree=5.0), go(None, sigma_learned=None), atol=1e-6)
+        np.testing.assert_allclose(go(near, learned_agree=5.0), go(near), atol=1e-9)
+    with pytest.raises(OptionError, match="learned_agree=5.0: batch GO only"):
+        GOConfig.plain(**kw, learned_agree=5.0, mode="online").check()
+
+
 def _sim_with_power(cfg, anchors, rows, rng):
     """t, tag positions (T, 2, 3), ranges (T, 2, A) and power (T, 2, A, 2) of one simulated sequence."""
     truth, _ = sim_sequence(cfg, anchors, rows, rng)

@@ -160,3 +160,48 @@ def test_anchor_bias_states_hold_a_biased_anchor_within_1_3x(drive, clean):
     assert not OnlineGO(anchors, CFG, 2, ground=ground).anchor_bias().any()  # off: no bias keys
     with pytest.raises(OptionError, match="online_anchor_bias=0.5: needs go.gtsam_ranges=fixed"):
         replace(CFG, online_anchor_bias=0.5, gtsam_ranges="anchor_keys").check()
+
+
+# batch GO on GTSAM with the recipes' priors (no learner)
+BATCH = GOConfig.plain(sigma_speed=0.5, sigma_height=0.5, outlier_gate=10.0, motion_dt="time", backend="gtsam")
+
+
+@pytest.fixture(scope="module")
+def batch_clean(drive):
+    from uloc.baselines.estimate import Job, estimate
+    from uloc.baselines.go import GOProblem
+
+    anchors, t, _, ranges, _, ground = drive
+    problem = GOProblem(t, ranges, anchors, ground=ground)
+    return problem, estimate(Job("go", problem, BATCH), bar=False)
+
+
+@pytest.mark.parametrize("rank,meters", [(0, 1.0), (3, -1.0), (6, 1.0)])
+def test_batch_bias_check_corrects_a_biased_anchor(drive, batch_clean, rank, meters, capsys):
+    """go.bias_check: after batch GO's first pass, a biased anchor's median leave-one-out residual
+    over the drive is its bias (within 0.2 m), it alone is flagged, and the second pass on its
+    corrected ranges is within issue 49's 1.3x the clean RMSE (1.00x here, 1.16-1.23x
+    uncorrected, which the test also asserts is worse). On the clean drive nothing is flagged,
+    so the estimates are the plain ones."""
+    from dataclasses import replace
+
+    from uloc.baselines.estimate import Job, bias_corrected, estimate
+    from uloc.baselines.health import drive_biases
+    from uloc.errors import OptionError
+
+    anchors, t, pos, ranges, _, _ = drive
+    problem, clean_est = batch_clean
+    assert bias_corrected(problem, clean_est, 0.5) is None
+    bias, flagged = drive_biases(anchors, t, ranges, clean_est, 0.5)
+    assert not flagged and np.nanmax(np.abs(bias)) < 0.2, bias
+    a = int(np.argsort(-(ranges > 0).sum(axis=(0, 1)), kind="stable")[rank])
+    faulty_problem = replace(problem, ranges=faulty(drive, {"kind": "bias", "anchor": a, "meters": meters}))
+    plain = estimate(Job("go", faulty_problem, BATCH), bar=False)
+    _, flagged = drive_biases(anchors, t, faulty_problem.ranges, plain, 0.5)
+    assert list(flagged) == [a] and abs(flagged[a] - meters) < 0.2, flagged
+    checked = estimate(Job("go", faulty_problem, replace(BATCH, bias_check=0.5), "sim"), bar=False)
+    assert f"GO sim: anchor {a} reads {flagged[a]:+.2f} m" in capsys.readouterr().out
+    assert rmse_mid(checked, pos) <= 1.3 * rmse_mid(clean_est, pos)
+    assert rmse_mid(checked, pos) < rmse_mid(plain, pos)
+    with pytest.raises(OptionError, match="bias_check=0.5: batch GO only"):
+        replace(BATCH, bias_check=0.5, mode="online").check()

@@ -99,8 +99,14 @@ def _solve(job: Job, bar: bool = True) -> tuple[np.ndarray, tuple[int, int]]:
     try:
         quick = job.place is not None and cfg.place_first == "quick"  # only to place the ranges (see GOConfig)
         X = solve(problem, starts.first, quick_config(cfg) if quick else cfg, progress, alternatives)
-        if job.place is None:
+        corrected = None if cfg.bias_check is None else bias_corrected(problem, X, cfg.bias_check, job.name)
+        if job.place is None and corrected is None:
             return X, (0, 0)
+        if corrected is not None:
+            problem = corrected
+        if job.place is None:  # the second pass: the corrected ranges, from the first pass's solution
+            progress_bar.reset()
+            return solve(problem, X, cfg, progress, None), (0, 0)
         rel = job.place.relative_sigma(X, problem.ranges)  # each range's sigma from the place of X
         got = np.isfinite(rel)
         progress_bar.reset()
@@ -112,6 +118,25 @@ def _solve(job: Job, bar: bool = True) -> tuple[np.ndarray, tuple[int, int]]:
         return X, (int(got.sum()), int((problem.ranges > 0).sum()))
     finally:
         progress_bar.close()
+
+
+def bias_corrected(problem: GOProblem, X: np.ndarray, flag: float, name: str = "") -> GOProblem | None:
+    """``problem`` with the ranges of every anchor that ``go.bias_check`` flags at the solution
+    ``X`` less its bias (:func:`uloc.baselines.health.drive_biases`), one line printed per
+    anchor; None when no anchor is flagged."""
+    from uloc.baselines.health import drive_biases
+
+    heard = problem.ranges > 0
+    metres = np.where(heard, (problem.ranges - problem.offset) / problem.scale, 0.0)
+    bias, flagged = drive_biases(problem.anchors, problem.t, metres, X, flag)
+    if not flagged:
+        return None
+    ranges = problem.ranges.copy()
+    for a, b in flagged.items():
+        print(f"[uloc] GO {name}: anchor {a} reads {b:+.2f} m (median leave-one-out residual over the drive): "
+              "its ranges corrected", flush=True)
+        ranges[..., a] = np.where(heard[..., a], np.maximum(ranges[..., a] - b * problem.scale[a], 1e-3), 0.0)
+    return replace(problem, ranges=ranges)
 
 
 def estimate(job: Job, bar: bool = True) -> np.ndarray:

@@ -58,12 +58,16 @@ def learned_steps(window, cfg) -> np.ndarray:
     that hears one, the median |range residual| at the learner's estimate within ``outlier_gate``
     m. A few ranges can have two solutions (three anchors: a mirror across their plane); the
     check lets the learner pick the one it is near, and keeps it out where it is far from every
-    solution (off its training map, tens of metres off)."""
+    solution (off its training map, tens of metres off). With ``learned_agree``, a step where a tag
+    hears ranges that the learner's estimate misses by a median of more than that many metres has
+    no prior: with one or two anchors heard, a learner tens of metres off would pull the track
+    along their range circles (steps where no tag hears an anchor keep it)."""
     T = window.ranges.shape[0]
     if cfg.learned_max_anchors is None:
         return np.ones(T, bool)
     on = few_anchors(window.ranges, cfg.learned_max_anchors)
-    if cfg.learned_check_anchors is not None and window.learned is not None:
+    check, agree_within = cfg.learned_check_anchors, cfg.learned_agree
+    if (check is not None or agree_within is not None) and window.learned is not None:
         heard = window.ranges > 0  # (T, tags, A)
         dist = np.linalg.norm(window.learned[:, :, None, :] - window.anchors[None, None], axis=-1)
         r = np.where(heard, np.abs(window.scale * dist + window.offset - window.ranges), np.nan)
@@ -71,8 +75,14 @@ def learned_steps(window, cfg) -> np.ndarray:
             warnings.simplefilter("ignore", RuntimeWarning)  # a tag that hears nothing: an all-NaN median
             med = np.nanmedian(r, axis=-1)  # (T, tags); NaN where the learner is unknown (its jumps)
         hears = heard.any(axis=-1)
-        agree = (~hears | (med <= cfg.outlier_gate)).all(axis=1) & hears.any(axis=1)
-        on = on | (few_anchors(window.ranges, cfg.learned_check_anchors) & agree)
+
+        def agree(within: float) -> np.ndarray:  # (T,): every tag that hears a range agrees
+            return (~hears | (med <= within)).all(axis=1)
+
+        if check is not None:
+            on = on | (few_anchors(window.ranges, check) & agree(cfg.outlier_gate) & hears.any(axis=1))
+        if agree_within is not None:  # not where the learner contradicts the few ranges heard
+            on = on & agree(agree_within)
     return on
 
 

@@ -85,6 +85,12 @@ class GOConfig:
     # online: the ranges of an anchor that the anchor monitor (uloc.baselines.health) flags as
     # biased are corrected by its bias estimate before they enter the graph
     online_bias_correction: bool = _DEFAULTS["online_bias_correction"]
+    # batch (None: off): after the first pass, each anchor's median leave-one-out range residual
+    # over the whole drive (uloc.baselines.health.drive_biases); an anchor whose median exceeds
+    # this many metres reads long or short by a constant, and the second pass takes its ranges
+    # less that median (in no recipe: on real drives GO's height error shows as a healthy
+    # anchor's bias there; docs/experiments.md, 2026-12-25, evening)
+    bias_check: float | None = _DEFAULTS["bias_check"]
     # online, go.gtsam_ranges=fixed: a range bias per anchor estimated by the smoother (m: the
     # zero-mean prior's sigma; None: off): each range of anchor a reads its distance plus b_a
     online_anchor_bias: float | None = _DEFAULTS["online_anchor_bias"]
@@ -167,6 +173,10 @@ class GOConfig:
     # with it, the prior also acts at the steps at which no tag hears more than this many anchors
     # where the learner agrees with the ranges (uloc.baselines.factors.learned_steps; batch only)
     learned_check_anchors: int | None = _DEFAULTS["learned_check_anchors"]
+    # ... and only where the learner agrees with the ranges heard (None: off): at a step where a tag
+    # hears an anchor, the median |range residual| at the learner's estimate within this many metres
+    # (uloc.baselines.factors.learned_steps; batch only)
+    learned_agree: float | None = _DEFAULTS["learned_agree"]
     # ... from the learner's running median (None: its raw estimates): per tag and axis over
     # 2 * learned_smooth + 1 steps. The learner's window ends are 50 ms apart and its single-window
     # errors come and go (tens of metres from one window to the next where few anchors are heard:
@@ -276,6 +286,9 @@ class GOConfig:
             bad("online_jump", "choose track or learner")
         if not isinstance(self.online_bias_correction, bool):
             bad("online_bias_correction", "true or false")
+        real("bias_check", optional=True, what="a bias in metres > 0")
+        if self.bias_check is not None and self.mode != "batch":
+            bad("bias_check", "batch GO only (go.mode=batch; online the anchor monitor flags a bias)")
         real("online_anchor_bias", optional=True, what="a bias sigma in metres > 0")
         count("online_anchor_bias_from", 1, "a number of anchors >= 1")
         if self.online_anchor_bias is not None and self.gtsam_ranges != "fixed":
@@ -323,6 +336,9 @@ class GOConfig:
         real("road_near", what="a distance in metres > 0")
         for name in ("learned_max_anchors", "road_max_anchors"):
             count(name, 0, "a number of anchors >= 0", optional=True)
+        real("learned_agree", optional=True, what="a distance in metres > 0")
+        if self.learned_agree is not None and self.mode == "online":
+            bad("learned_agree", "batch GO only (go.mode=batch)")
         if self.learned_check_anchors is not None:
             most = self.learned_max_anchors
             count("learned_check_anchors", 0 if most is None else most + 1,

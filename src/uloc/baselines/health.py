@@ -133,3 +133,18 @@ class AnchorMonitor:
     def describe(flags: dict[int, str]) -> str:
         """``3:bias+0.98;7:dead`` ('' when every anchor looks well)."""
         return ";".join(f"{a}:{v}" for a, v in sorted(flags.items()))
+
+
+def drive_biases(anchors: np.ndarray, t: np.ndarray, ranges: np.ndarray, est: np.ndarray, flag: float,
+                 every: int = 10, min_samples: int = 40) -> tuple[np.ndarray, dict[int, float]]:
+    """Each anchor's range bias over a whole drive, from a solution ``est`` (T, tags, 3) of its
+    ``ranges`` (T, tags, A; in metres, 0 = not heard): an :class:`AnchorMonitor` fed every row
+    with its window the whole drive, so each estimate is the median of the anchor's leave-one-out
+    residuals over every ``every``-th row (with the monitor's rules: a flagged anchor out of the
+    others' positions, a second flag at twice ``flag``). Returns the estimates (A,) m (NaN with
+    fewer than ``min_samples`` residuals) and the flagged anchors with their bias."""
+    monitor = AnchorMonitor(anchors, window_s=np.inf, every=every, bias_flag=flag, min_samples=min_samples)
+    for i in range(len(t)):
+        monitor.update(t[i], ranges[i], est[i])
+    bias = monitor.bias()
+    return bias, {int(a): float(bias[a]) for a in sorted(monitor.suspects)}

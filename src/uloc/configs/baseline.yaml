@@ -60,6 +60,10 @@ go:
                       # 30 s median beyond 0.5 m, uloc.baselines.health) has its ranges corrected by that
                       # estimate (online); off: chosen on the spatial hold-out, where a healthy anchor was
                       # flagged and "corrected" on the clean drive (docs/experiments.md, 2026-12-21)
+  bias_check: null    # m: after batch GO's first pass, each anchor's leave-one-out range residual over the whole
+                      # drive (uloc.baselines.health); an anchor whose median exceeds this has its ranges less
+                      # that median in a second pass (a constant bias: antenna delay); null: off. An option, in
+                      # no recipe: on clean cv drives it flags the healthy anchor 4 (docs/experiments.md) (batch)
   online_anchor_bias: null  # m: a constant range bias per anchor, estimated online by the smoother under a
                       # zero-mean prior of this sigma (each range reads its distance plus its anchor's bias;
                       # go.gtsam_ranges=fixed); null: none. An option, in no recipe (docs/experiments.md)
@@ -120,6 +124,9 @@ go:
                       # where the learner agrees with the ranges (each tag's median |range residual| at its
                       # estimate within outlier_gate m): of a mirror's two solutions, the one the learner
                       # is near (null: off; batch only; docs/experiments.md 2026-12-25)
+  learned_agree: null   # m: the prior only at the steps where every tag that hears an anchor has the learner's
+                      # estimate within this median |range residual| (a learner tens of metres off would pull the
+                      # track along the few ranges' circles); null: off (batch)
   learned_smooth: null  # steps: that prior from the learner's running median over 2k+1 steps (null: its raw
                       # estimates); off: chosen on the hold-out, rejected after a test run (test-informed, Idea 6)
   learned_sigma_ref: null  # m: that prior's sigma x max(1, the learner's head sigma / this) ** learned_sigma_power,
