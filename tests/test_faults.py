@@ -107,3 +107,32 @@ def test_robustness_scores_a_recipe_under_each_fault(tmp_path):
     assert next((out / "data" / "dead_a0").rglob("slamprior/sim_train_0_packed.csv")).is_symlink()
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["robustness/failed"] == 0 and metrics["robustness/nonfinite"] == 0
+
+
+def test_robustness_on_a_cv_fold_faults_only_its_held_out_sequence(tmp_path):
+    """robustness with fold.*: every stage trains on the fold's training sequences (sim_test_1
+    among them) and is scored on its held-out one, which alone carries the fault."""
+    from conftest import compose_cfg
+
+    from test_run import TINY
+    from uloc.tasks.robustness import robustness
+
+    out = tmp_path / "rob"
+    names = ["sim_train_0", "sim_train_1", "sim_test_0", "sim_test_1"]
+    cfg = compose_cfg(tmp_path, ["recipe=demo_sim", *TINY, "grid.dead=[0]", "grid.bias=[]", "grid.dropout=[]",
+                                 "grid.nlos=[]", "fold.scheme=loso", f"fold.sequences=[{','.join(names)}]",
+                                 "fold.index=2"], "robustness")
+    cfg.paths.output_dir = str(out)
+    _, objects = robustness(cfg)
+    table = objects["table"]
+    assert set(table.sequence) == {"sim_test_0"} and set(table.scenario) == {"clean", "dead_a0"}
+    assert np.isfinite(table.rmse).all()
+    assert next((out / "data" / "dead_a0").rglob("slamprior/sim_test_1_packed.csv")).is_symlink()
+    dead = read_mcd_csv(next((out / "data" / "dead_a0").rglob("slamprior/sim_test_0_packed.csv")))
+    assert not (dead.ranges[..., 0] > 0).any()
+    for scenario, stage in (("clean", "learner"), ("dead_a0", "geometry")):  # the learner trained in the fold
+        command = json.loads((out / "runs" / scenario / stage / "run.json").read_text())["command"]
+        assert "data.test=[sim_test_0]" in command and "sim_test_1" in command, command
+    # the faulty scenario tests that checkpoint on the split stored with it, the fold's
+    scored = json.loads((out / "runs" / "dead_a0" / "learner" / "metrics.json").read_text())
+    assert "test/rmse/sim_test_0" in scored and not any("sim_test_1" in k for k in scored), sorted(scored)

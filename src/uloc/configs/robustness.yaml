@@ -19,6 +19,13 @@ grid:
 scenarios: []
 # per stage, a finished run folder whose learner to use instead of training one (+reuse.learner=...)
 reuse: {}
+# one fold of a cross-validation by sequence, as for run: the folds of `scheme` (loso | a number of
+# folds) over `sequences`, this being fold `index` (null: the recipe's own split); every stage then
+# trains on the fold's training sequences and the faults go into its held-out ones
+fold:
+  scheme: loso
+  sequences: []
+  index: null
 experiment_name: ${recipe.experiment_name}
 
 hydra:

@@ -2,6 +2,12 @@
 
     python -m uloc robustness recipe=mcd_best_online recipe.stages.learner.ckpt_path=<learner.ckpt>
     python -m uloc robustness recipe=mcd_best_online +reuse.learner=<a run>/learner 'grid.bias=[1.0]'
+    python -m uloc robustness recipe=mcd_best_gtsam fold.scheme=loso 'fold.sequences=[...]' fold.index=4 \
+        +reuse.learner=<that fold's run>/learner
+
+With ``fold.*`` (as for ``run``: one fold of a cross-validation by sequence) every stage trains on
+the fold's training sequences and the faults go into its held-out ones, so a fault's effect is
+measured on drives the recipe's design has not looked at.
 
 Each scenario is a list of faults (:mod:`uloc.data.faults`) applied to every test sequence (the
 same faults and seed for each; the training files are untouched): the clean run, every anchor dead
@@ -38,7 +44,15 @@ from uloc.data.faults import Fault, apply
 from uloc.data.readers import read_mcd_csv, write_mcd_csv
 from uloc.errors import ULocError
 from uloc.tasks import builders, reporting, resources
-from uloc.tasks.run import ParentRun, _best_checkpoint, _compose, check_recipe, run, stage_data
+from uloc.tasks.run import (
+    ParentRun,
+    _best_checkpoint,
+    _compose,
+    check_recipe,
+    fold_overrides,
+    run,
+    stage_data,
+)
 
 log = logging.getLogger("uloc")
 #: the label folders of an MCD-layout data folder whose test files get the faults
@@ -91,10 +105,11 @@ def scenarios(grid, extra, n_anchors: int) -> list[dict]:
     return out
 
 
-def _test_files(recipe, stages: dict, out: Path):
-    """(the data module of the recipe's final stage, its test sequences' names)."""
+def _test_files(recipe, stages: dict, out: Path, split: list[str] = ()):
+    """(the data module of the recipe's final stage, its test sequences' names); ``split``: a
+    fold's data split, as overrides."""
     final = stages[str(recipe.get("final") or list(stages)[-1])]
-    dm = builders.build_datamodule(stage_data(final, out / "runs" / "clean", out))
+    dm = builders.build_datamodule(stage_data(final, out / "runs" / "clean", out, split))
     if not hasattr(dm, "label_dir"):
         raise ULocError(f"robustness: data {dm.name} is not in the MCD layout (packed CSVs with ranges per anchor)")
     dm.prepare_data()  # simulated data: generated here
@@ -206,7 +221,8 @@ def robustness(cfg: DictConfig):
     stages = check_recipe(cfg.get("recipe"))
     name = str(cfg.recipe.name)
     out = reporting.output_dir(cfg)
-    dm, names = _test_files(cfg.recipe, stages, out)
+    split = fold_overrides(cfg)  # a cv fold's split (none without fold.index)
+    dm, names = _test_files(cfg.recipe, stages, out, split)
     first = read_mcd_csv(dm.label_dir() / f"{names[0]}_packed.csv", name=names[0])
     grid = scenarios(cfg.grid, cfg.get("scenarios"), first.ranges.shape[2])
     fits = _fit_stages(stages)
@@ -226,6 +242,10 @@ def robustness(cfg: DictConfig):
             folder = out / "runs" / scen["name"]
             overrides = [f"data_root={root}", f"seed={int(cfg.seed)}",
                          "within.kind=robustness", f"within.id={rid}", f"within.label={scen['name']}"]
+            if split:  # the run then applies the fold's split to every stage
+                fold = cfg.fold
+                overrides += [f"fold.scheme={fold.scheme}", f"fold.sequences=[{','.join(map(str, fold.sequences))}]",
+                              f"fold.index={int(fold.index)}"]
             if parent.run_id:
                 overrides.append(f"within.run_id={parent.run_id}")
             run_cfg = _run_config(cfg, overrides, folder, reuse if scen["name"] == "clean" else {})

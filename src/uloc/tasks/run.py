@@ -227,7 +227,8 @@ def _stage_overrides(cfg, stage: str, spec: dict, folder: Path, run_dir: Path, o
     if task == "fit" and last.is_file():
         own.append(f"ckpt_path={last}")
         print(f"[uloc] stage {stage}: resuming from {last}", flush=True)
-    own += fold_overrides(cfg)
+    if task != "test":  # a tested checkpoint keeps the split stored with it (a fold's learner: the fold's)
+        own += fold_overrides(cfg)
     own += [f"seed={int(cfg.seed)}", f"experiment_name={experiment}", f"logger={_logger_choice(cfg)}"]
     return task, own
 
@@ -237,9 +238,10 @@ def own_overrides(spec: dict, run_dir: Path) -> list[str]:
     return [o.replace("{run_dir}", str(run_dir)) for o in spec["overrides"] + spec["extra"]]
 
 
-def stage_data(spec: dict, run_dir: Path, output_dir: Path) -> DictConfig:
-    """The data config a stage composes with its own overrides, for a recipe run in ``run_dir``."""
-    return _compose(spec["task"], [*own_overrides(spec, run_dir), f"paths.output_dir={output_dir}"]).data
+def stage_data(spec: dict, run_dir: Path, output_dir: Path, extra: list[str] = ()) -> DictConfig:
+    """The data config a stage composes with its own overrides (then ``extra``, e.g. a fold's
+    split), for a recipe run in ``run_dir``."""
+    return _compose(spec["task"], [*own_overrides(spec, run_dir), *extra, f"paths.output_dir={output_dir}"]).data
 
 
 def current_fold(cfg) -> dict | None:
