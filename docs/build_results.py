@@ -346,8 +346,9 @@ def mcd_cv_best() -> str:
 
 def mcd_cv_seeds() -> str:
     """The best recipe's cv folds over seeds 0-2 (each cell "seed 0 / seed 1 / seed 2", "–" where
-    that fold and seed has not run), beside each fold's learner alone and the online recipe on it."""
-    names = ("mcd_best", "mcd_best_learner", "mcd_best_online")
+    that fold and seed has not run), beside each fold's learner alone and the GTSAM and online
+    recipes on it."""
+    names = ("mcd_best", "mcd_best_learner", "mcd_best_gtsam", "mcd_best_online")
     runs = {(n, s): _by_fold(CV_BEST_ANY.format(name=n, seed=s)) for n in names for s in CV_SEEDS}
     folds = sorted({i for (n, _), by in runs.items() if n == "mcd_best" for i in by})
     rows = []
@@ -359,7 +360,8 @@ def mcd_cv_seeds() -> str:
     done = [len(runs["mcd_best", s]) for s in CV_SEEDS]
     label = " / ".join(map(str, CV_SEEDS))
     return table(["fold", "held-out sequence", f"`mcd_best`, cv, seeds {label}", f"its learner alone, seeds {label}",
-                  f"`mcd_best_online`, its learner, seeds {label}"], rows, right_from=2) + (
+                  f"`mcd_best_gtsam`, its learner, seeds {label}", f"`mcd_best_online`, its learner, seeds {label}"],
+                 rows, right_from=2) + (
         f"\n\nFolds run per seed: {' / '.join(map(str, done))} of 11.")
 
 
