@@ -242,10 +242,6 @@ def robustness(cfg: DictConfig):
             folder = out / "runs" / scen["name"]
             overrides = [f"data_root={root}", f"seed={int(cfg.seed)}",
                          "within.kind=robustness", f"within.id={rid}", f"within.label={scen['name']}"]
-            if split:  # the run then applies the fold's split to every stage
-                fold = cfg.fold
-                overrides += [f"fold.scheme={fold.scheme}", f"fold.sequences=[{','.join(map(str, fold.sequences))}]",
-                              f"fold.index={int(fold.index)}"]
             if parent.run_id:
                 overrides.append(f"within.run_id={parent.run_id}")
             run_cfg = _run_config(cfg, overrides, folder, reuse if scen["name"] == "clean" else {})
@@ -306,10 +302,12 @@ def robustness(cfg: DictConfig):
 
 
 def _run_config(cfg, overrides: list[str], folder: Path, reuse: dict) -> DictConfig:
-    """``run``'s config for one scenario: this task's recipe (as resolved), logger and ``reuse``."""
+    """``run``'s config for one scenario: this task's recipe (as resolved), logger, fold (the run
+    applies its split to every stage) and ``reuse``."""
     run_cfg = _compose("run", [*overrides, f"paths.output_dir={folder}"])
     with open_dict(run_cfg):
         run_cfg.recipe = OmegaConf.create(builders.plain(cfg.recipe))
+        run_cfg.fold = OmegaConf.create(builders.plain(cfg.fold))
         run_cfg.experiment_name = str(cfg.experiment_name)
         run_cfg.logger = OmegaConf.create(builders.plain(cfg.logger)) if cfg.get("logger") is not None else None
         run_cfg.reuse = OmegaConf.create(reuse)
