@@ -100,13 +100,13 @@ def _solve(job: Job, bar: bool = True) -> tuple[np.ndarray, tuple[int, int]]:
         quick = job.place is not None and cfg.place_first == "quick"  # only to place the ranges (see GOConfig)
         X = solve(problem, starts.first, quick_config(cfg) if quick else cfg, progress, alternatives)
         corrected = None if cfg.bias_check is None else bias_corrected(problem, X, cfg.bias_check, job.name)
-        if job.place is None and corrected is None:
-            return X, (0, 0)
+        if job.place is None:  # a second pass only on corrected ranges, from the first pass's solution
+            if corrected is None:
+                return X, (0, 0)
+            progress_bar.reset()
+            return solve(corrected, X, cfg, progress, None), (0, 0)
         if corrected is not None:
             problem = corrected
-        if job.place is None:  # the second pass: the corrected ranges, from the first pass's solution
-            progress_bar.reset()
-            return solve(problem, X, cfg, progress, None), (0, 0)
         rel = job.place.relative_sigma(X, problem.ranges)  # each range's sigma from the place of X
         got = np.isfinite(rel)
         progress_bar.reset()
@@ -128,7 +128,7 @@ def bias_corrected(problem: GOProblem, X: np.ndarray, flag: float, name: str = "
 
     heard = problem.ranges > 0
     metres = np.where(heard, (problem.ranges - problem.offset) / problem.scale, 0.0)
-    bias, flagged = drive_biases(problem.anchors, problem.t, metres, X, flag)
+    _, flagged = drive_biases(problem.anchors, problem.t, metres, X, flag)
     if not flagged:
         return None
     ranges = problem.ranges.copy()
