@@ -151,3 +151,24 @@ def test_compile_learner_compiles_before_the_first_row_or_stays_eager(monkeypatc
         with pytest.warns(RuntimeWarning, match="compiling the learner failed"):
             assert not loc.compile_learner()
         assert loc.learner is learner and calls == []
+
+
+def test_the_stream_runs_the_learner_only_on_the_windows_the_data_modules_keep():
+    """The localizer's learner answers at a row only where the data modules keep the window
+    ending there (uloc.data.windows.make_windows: no long gap inside it, some anchor heard):
+    the windows the learner was trained on, and those at which a recipe run scores it."""
+    import torch
+
+    from uloc.data.windows import anchors_heard, make_windows
+
+    loc = _tiny_localizer(lambda x: torch.ones(x.shape[0], 3))
+    t = np.r_[np.arange(12) * 0.05, 3.0 + np.arange(12) * 0.05]  # a 2.45 s gap after row 11
+    ranges = np.full((len(t), 1, 4), 20.0)
+    ranges[18:23] = 0.0  # five rows with no anchor heard: the window of rows 18-22 hears none
+    answered = []
+    for i in range(len(t)):
+        loc.step(t[i], ranges[i, 0], ranges[i])
+        answered.append(loc.learned_now() is not None)
+    kept = make_windows(t, anchors_heard(ranges), 5) + 4  # the rows that end a kept window
+    assert np.flatnonzero(answered).tolist() == kept.tolist()
+    assert not answered[13] and answered[11] and answered[16] and not answered[22] and answered[23]

@@ -40,11 +40,16 @@ def make_windows(
     if n <= 0:
         return np.zeros(0, dtype=np.int64)
     span = t[seq_len - 1 :] - t[:n]  # (n,)
-    ok = span < 2 * seq_len * bin_s
-    if min_anchors > 0:
-        best = sliding_window_view(heard, seq_len).max(axis=1)  # (n,)
-        ok &= best >= min_anchors
-    return np.flatnonzero(ok).astype(np.int64)
+    best = sliding_window_view(heard, seq_len).max(axis=1)  # (n,)
+    return np.flatnonzero(window_kept(span, best, seq_len, min_anchors, bin_s)).astype(np.int64)
+
+
+def window_kept(span, most, seq_len: int, min_anchors: int = 1, bin_s: float = 0.05):
+    """Whether a window is kept (the module's rules), elementwise: ``span`` its time span
+    ``t[last] - t[first]`` (s), ``most`` the most anchors heard at one of its steps. One rule for
+    the data modules' windows and for a stream's (:mod:`uloc.tasks.localizer`)."""
+    ok = np.asarray(span) < 2 * seq_len * bin_s
+    return ok & (np.asarray(most) >= min_anchors) if min_anchors > 0 else ok
 
 
 def gather_windows(values: np.ndarray, starts: np.ndarray, seq_len: int) -> np.ndarray:

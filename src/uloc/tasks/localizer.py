@@ -36,6 +36,7 @@ from omegaconf import OmegaConf
 from uloc.baselines.go import GOConfig, GroundMap
 from uloc.baselines.online import FixedLag, OnlineGO, fill
 from uloc.baselines.ranging import PlaceModel, RangeModel
+from uloc.data.windows import window_kept
 from uloc.errors import ULocError
 from uloc.evaluation.site import Site
 
@@ -79,6 +80,8 @@ class Localizer:
     def reset(self) -> None:
         """Forget every row: the next is the first of a new drive."""
         self.window: deque = deque(maxlen=self.layout.seq_len)
+        self.times: deque = deque(maxlen=self.layout.seq_len)  # the window's row times and anchors heard
+        self.heard: deque = deque(maxlen=self.layout.seq_len)
         self.online = OnlineGO(self.site.anchors, self.go_cfg, len(self.layout.tag_index), ground=self.ground,
                                dt_typical=self.dt_typical, place=self.place)
 
@@ -114,8 +117,14 @@ class Localizer:
 
     def learned_now(self) -> np.ndarray | None:
         """The learner's tag positions (tags, 3) in frame G for the window ending at the last row
-        pushed (None until ``seq_len`` rows are in)."""
-        if len(self.window) < self.layout.seq_len:
+        pushed; None until ``seq_len`` rows are in, and where the data modules drop that window
+        (:func:`uloc.data.windows.window_kept`: it spans a long gap, or no step hears
+        ``data.min_anchors``): the learner never saw such a window, and the recipe run that scores
+        this localizer has no estimate there either."""
+        data = self.layout.data
+        if len(self.window) < self.layout.seq_len or not window_kept(
+                self.times[-1] - self.times[0], max(self.heard), self.layout.seq_len,
+                int(data.get("min_anchors", 1)), float(data.get("bin_s", 0.05))):
             return None
         with torch.no_grad():
             out = self.learner(torch.from_numpy(np.stack(self.window))[None])
@@ -124,6 +133,8 @@ class Localizer:
 
     def step(self, t: float, x_row: np.ndarray, ranges: np.ndarray, power: np.ndarray | None = None):
         self.window.append(np.asarray(x_row, np.float32))
+        self.times.append(float(t))
+        self.heard.append(int((np.asarray(ranges) > 0).any(axis=0).sum()))  # distinct anchors, any tag
         asked = []
 
         def learned():  # GO asks for it where it uses it (go.online_learner)

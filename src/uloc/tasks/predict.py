@@ -19,6 +19,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from uloc.baselines.health import AnchorMonitor
+from uloc.data.windows import anchors_heard, make_windows
 from uloc.errors import ULocError
 from uloc.evaluation import scoring
 from uloc.evaluation.estimates import Layout
@@ -207,7 +208,13 @@ def _predict_localizer(cfg: DictConfig) -> tuple[dict[str, float], dict]:
     if np.isfinite(labels).all() and np.abs(labels).sum() > 0:  # the file's own labels (frame of its labels)
         err = pos.mean(1) - labels.mean(1)
         metrics["predict/rmse"] = scoring.rmse(err)
-        print(f"[uloc] RMSE against the file's labels ({len(seq):,} rows, tag midpoint): {metrics['predict/rmse']:.3f} m")
+        # the recipe's metric: the rows that end a window the data modules keep (a run's test rows)
+        ends = make_windows(seq.t, anchors_heard(seq.ranges[:, list(loc.layout.tag_index)]), dm.seq_len,
+                            dm.min_anchors, dm.bin_s) + dm.seq_len - 1
+        metrics["predict/rmse_windows"] = scoring.rmse(err[ends]) if len(ends) else float("nan")
+        print(f"[uloc] RMSE against the file's labels ({len(seq):,} rows, tag midpoint): {metrics['predict/rmse']:.3f} m; "
+              f"at the {len(ends):,} rows that end a window (a recipe run's metric): "
+              f"{metrics['predict/rmse_windows']:.3f} m")
         if smoothed is not None:
             metrics["predict/rmse_smoothed"] = scoring.rmse(smoothed.mean(1) - labels.mean(1))
             print(f"[uloc] the same, {loc.go_cfg.online_smooth_lag} rows late (go.online_smooth_lag): "
