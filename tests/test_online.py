@@ -317,3 +317,27 @@ def test_the_online_map_start_moves_a_start_off_the_map_onto_it():
         replace(cfg, online_map_start=30.0, map_start=None).check()
     with pytest.raises(ValueError, match="online_map_start needs the training positions"):
         run(replace(cfg, online_map_start=30.0), None)  # no map: refused, not silently off
+
+
+@pytest.mark.parametrize("seed,extra,first", [(3, 60.0, 0), (5, 60.0, 1)])
+def test_a_start_where_one_tags_multilateration_runs_through_an_nlos_range(monkeypatch, seed, extra, first):
+    """The first 12 rows: both tags hear the same four anchors, tag 0 one of them 60 m long (NLOS),
+    so the two tags' multilaterations start far apart. The tags start together at the start that
+    fits both tags' ranges; left apart, the lever drags them through the smoother's first steps
+    and a tag lands tens to hundreds of metres off."""
+    _, anchors, t, pos, ranges = simulate(rows=100, seed=seed)
+    bad = ranges.copy()
+    dist = np.linalg.norm(pos[:, :, None, :] - anchors[None, None], axis=-1)  # (T, tags, A)
+    near = np.argsort(dist[0, 0])[first:first + 4]
+    bad[:12] = 0.0
+    bad[:12][:, :, near] = dist[:12][:, :, near]
+    bad[:12, 0, near[1]] += extra
+
+    def first_rows():
+        online = OnlineGO(anchors, CFG, 2)
+        est = np.stack([online.update(t[i], bad[i]) for i in range(40)])
+        return np.linalg.norm(est[:12] - pos[:12], axis=-1).max()
+
+    assert first_rows() < 6.0
+    monkeypatch.setattr(OnlineGO, "_agreed", lambda self, out, solved, ranges: out)
+    assert first_rows() > 50.0

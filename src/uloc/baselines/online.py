@@ -188,7 +188,7 @@ class OnlineGO:
         """A new track's first positions: multilateration with >= 3 anchors, else the learner's,
         else the prediction, else the anchors' centroid in xy at the prior map's height there (or
         z = 0, multilateration's start: anchors at similar heights leave z's sign to the start)."""
-        out = np.empty((self.n, 3))
+        out, solved = np.empty((self.n, 3)), np.zeros(self.n, bool)
         for k in range(self.n):
             p, ok = multilaterate(ranges[None, k], self.anchors, self.scale, self.offset)
             if ok[0]:
@@ -201,7 +201,25 @@ class OnlineGO:
                 xy = self.anchors[:, :2].mean(axis=0)
                 z = self.ground(xy[None])[0] if self.ground is not None else np.nan
                 out[k] = [xy[0], xy[1], z if np.isfinite(z) else 0.0]
-        return out
+            solved[k] = ok[0]
+        return self._agreed(out, solved, ranges)
+
+    def _agreed(self, out: np.ndarray, solved: np.ndarray, ranges: np.ndarray) -> np.ndarray:
+        """The tags' start positions, with every tag at the multilaterated start that fits all
+        tags' ranges best (the median |residual| over every heard range) where two multilaterated
+        starts lie farther apart than the lever allows (5 m): the tags ride on one vehicle, and one
+        tag's multilateration can run through an NLOS range while another's holds. Left apart, the
+        lever drags the tags together through the smoother's first Gauss-Newton steps, which can
+        throw a tag hundreds of metres off for the first rows."""
+        if self.n < 2 or solved.sum() < 2:
+            return out
+        candidates = np.flatnonzero(solved)
+        if max(np.linalg.norm(out[i] - out[j]) for i in candidates for j in candidates) <= 5.0:
+            return out
+        fit = [np.median(np.abs(range_residuals(np.repeat(out[k][None, None], self.n, axis=1), ranges[None],
+                                                self.anchors, self.scale, self.offset, 1.0)))
+               for k in candidates]
+        return np.repeat(out[candidates[int(np.argmin(fit))]][None], self.n, axis=0)
 
     def _learned_ok(self, learned, predicted, t: float) -> np.ndarray | None:
         """The learner's positions less its jumps, or None. A jump: the learner farther than
