@@ -25,7 +25,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from uloc.evaluation.aggregate import GROUP_TAGS, combine_folds, read_result_files, seed_stats
+from uloc.evaluation.aggregate import GROUP_TAGS, read_result_files, seed_stats
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -292,24 +292,36 @@ MCD_ALL = ("ntu_day_04", "ntu_day_05", "ntu_day_06", "ntu_day_09", "ntu_night_03
 
 
 def mcd_cv() -> str:
-    """recipe=go cross-validated (leave one sequence out) per held-out sequence, beside the same
-    recipe on the test split."""
-    m, go = _first_seed("cv_go"), group("run_go")
-    (best,) = combine_folds(read_result_files([str(ROOT / CV_BEST_FOLDS)]))  # the finished folds, seed 0
-    b = best["metrics"]
-    head = ["held-out sequence", "`mcd_best`, cv, seed 0", "GO, cv (paper metric)", "GO, cv (frame G)", "off the map",
-            "GO, test split", "paper GO"]
+    """The best recipe cross-validated (leave one sequence out) per held-out sequence and seed,
+    the batch recipe on GTSAM with the same folds' learners, and recipe=go's cv."""
+    m = _first_seed("cv_go")
+    runs = {(n, s): _by_fold(CV_BEST_ANY.format(name=n, seed=s)) for n in ("mcd_best", "mcd_best_gtsam")
+            for s in CV_SEEDS}
+    seeds = [s for s in CV_SEEDS if runs["mcd_best", s]]
+    label = " / ".join(map(str, seeds))
+
+    def cell(name: str, seq: str) -> str:
+        values = [next((d["metrics"][f"test/rmse/{seq}"] for d in runs[name, s].values() if seq in d["fold"]["test"]),
+                       None) for s in seeds]
+        return " / ".join("–" if v is None else f"{v:.2f}" for v in values)
+
+    def mean(name: str) -> str:
+        out = []
+        for s in seeds:
+            values = [d["metrics"][f"test/rmse/{d['fold']['test'][0]}"] for d in runs[name, s].values()]
+            out.append(f"{statistics.mean(values):.2f} ({max(values):.2f})" + ("" if len(values) == 11 else
+                                                                             f" [{len(values)}]") if values else "–")
+        return " / ".join(out)
+
+    head = ["held-out sequence", f"`mcd_best`, seeds {label}", f"`mcd_best_gtsam`, seeds {label}",
+            "GO (paper metric)", "GO (frame G)", "off the map"]
     rows = []
     for seq in MCD_ALL:
         off = m.get(f"test/frac_uncovered/{seq}", 0.0)
-        rows.append([seq, f"{b[f'test/rmse/{seq}']:.2f}" if f"test/rmse/{seq}" in b else "not run",
-                     f"{m[f'test/rmse/{seq}']:.2f}", f"{m[f'test/rmse_G/{seq}']:.2f}", f"{100 * off:.0f} %",
-                     go.cell(f"test/rmse/{seq}") if seq in MCD else "–",
-                     f"{PAPER_MCD['GO'][seq]:.2f}" if seq in MCD else "–"])
-    done = len(best["folds"])
-    rows.append(["**mean over the folds** (worst)",
-                 f"**{b['test/rmse']:.2f}** ({b['test/rmse_max']:.2f})" + (f", {done} of 11" if done < 11 else ""),
-                 f"**{m['test/rmse']:.2f}** ({m['test/rmse_max']:.2f})", f"{m['test/rmse_G']:.2f}", "–", "–", "–"])
+        rows.append([seq, cell("mcd_best", seq), cell("mcd_best_gtsam", seq), f"{m[f'test/rmse/{seq}']:.2f}",
+                     f"{m[f'test/rmse_G/{seq}']:.2f}", f"{100 * off:.0f} %"])
+    rows.append(["**mean** (worst) [folds]", mean("mcd_best"), mean("mcd_best_gtsam"),
+                 f"**{m['test/rmse']:.2f}** ({m['test/rmse_max']:.2f})", f"{m['test/rmse_G']:.2f}", "–"])
     return table(head, rows)
 
 

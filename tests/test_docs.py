@@ -102,3 +102,28 @@ def test_recipe_results_come_from_the_committed_recipes(build_results):
                 digest = recipe_hash(OmegaConf.to_container(committed, resolve=True))
                 assert recipe_hash(recorded["config"]) == digest, f"{path}: ran another {recorded['name']} than the committed one"
                 assert recorded.get("hash") in (None, digest), path
+
+
+def test_cv_fold_files_come_from_the_committed_recipes(build_results):
+    """Every cv fold file behind the README's cross-validation table (the folds of ``cv
+    recipe=mcd_best`` and the recipes run on their learners) records the hash of the committed
+    recipe it names; a learner-stage file records its parent fold's. ``aggregate`` refuses to join
+    folds of different hashes, so a recipe changed mid-cv fails there as well as here."""
+    from hydra import compose, initialize_config_module
+    from omegaconf import OmegaConf
+
+    from uloc.evaluation.cv import recipe_hash
+
+    files = sorted(ROOT.glob(build_results.CV_BEST_ANY.format(name="*", seed="*")))
+    assert len(files) >= 11, "the cv fold files are missing"
+    digests: dict[str, str] = {}
+    with initialize_config_module(config_module="uloc.configs", version_base="1.3"):
+        for path in files:
+            recorded = json.loads(path.read_text())["recipe"]
+            name = recorded["name"]
+            if name not in digests:
+                committed = compose("run", overrides=[f"recipe={name}", "paths.output_dir=/tmp/x"]).recipe
+                digests[name] = recipe_hash(OmegaConf.to_container(committed, resolve=True))
+            assert recorded["hash"] == digests[name], f"{path}: ran another {name} than the committed one"
+            if "config" in recorded:
+                assert recipe_hash(recorded["config"]) == recorded["hash"], path
