@@ -313,15 +313,10 @@ def mcd_cv() -> str:
                                                                              f" [{len(values)}]") if values else "–")
         return " / ".join(out)
 
-    head = ["held-out sequence", f"`mcd_best`, seeds {label}", f"`mcd_best_gtsam`, seeds {label}",
-            "GO (paper metric)", "GO (frame G)", "off the map"]
-    rows = []
-    for seq in MCD_ALL:
-        off = m.get(f"test/frac_uncovered/{seq}", 0.0)
-        rows.append([seq, cell("mcd_best", seq), cell("mcd_best_gtsam", seq), f"{m[f'test/rmse/{seq}']:.2f}",
-                     f"{m[f'test/rmse_G/{seq}']:.2f}", f"{100 * off:.0f} %"])
+    head = ["held-out sequence", f"`mcd_best`, seeds {label}", f"`mcd_best_gtsam`, seeds {label}", "GO"]
+    rows = [[seq, cell("mcd_best", seq), cell("mcd_best_gtsam", seq), f"{m[f'test/rmse/{seq}']:.2f}"] for seq in MCD_ALL]
     rows.append(["**mean** (worst) [folds]", mean("mcd_best"), mean("mcd_best_gtsam"),
-                 f"**{m['test/rmse']:.2f}** ({m['test/rmse_max']:.2f})", f"{m['test/rmse_G']:.2f}", "–"])
+                 f"**{m['test/rmse']:.2f}** ({m['test/rmse_max']:.2f})"])
     return table(head, rows)
 
 
