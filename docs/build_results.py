@@ -295,8 +295,7 @@ def mcd_cv() -> str:
     """The best recipe cross-validated (leave one sequence out) per held-out sequence and seed,
     the batch recipe on GTSAM with the same folds' learners, and recipe=go's cv."""
     m = _first_seed("cv_go")
-    runs = {(n, s): _by_fold(CV_BEST_ANY.format(name=n, seed=s)) for n in ("mcd_best", "mcd_best_gtsam")
-            for s in CV_SEEDS}
+    runs = _cv_runs(("mcd_best", "mcd_best_gtsam"))
     seeds = [s for s in CV_SEEDS if runs["mcd_best", s]]
     label = " / ".join(map(str, seeds))
 
@@ -334,6 +333,11 @@ def _by_fold(pattern: str) -> dict[int, dict]:
     return {d["fold"]["index"]: d for d in (json.loads(f.read_text()) for f in sorted(ROOT.glob(pattern)))}
 
 
+def _cv_runs(names) -> dict[tuple[str, int], dict[int, dict]]:
+    """(name, seed) -> the fold files of that name and seed by fold index (see ``CV_BEST_ANY``)."""
+    return {(n, s): _by_fold(CV_BEST_ANY.format(name=n, seed=s)) for n in names for s in CV_SEEDS}
+
+
 def mcd_cv_best() -> str:
     """The finished folds of the best recipe's cross-validation (seed 0), each beside recipe=go's
     same fold and, where recorded, the fold's learner alone and the batch recipe on GTSAM and the
@@ -356,7 +360,7 @@ def mcd_cv_seeds() -> str:
     that fold and seed has not run), beside each fold's learner alone and the GTSAM and online
     recipes on it."""
     names = ("mcd_best", "mcd_best_learner", "mcd_best_gtsam", "mcd_best_online")
-    runs = {(n, s): _by_fold(CV_BEST_ANY.format(name=n, seed=s)) for n in names for s in CV_SEEDS}
+    runs = _cv_runs(names)
     folds = sorted({i for (n, _), by in runs.items() if n == "mcd_best" for i in by})
     rows = []
     for i in folds:

@@ -36,7 +36,7 @@ from omegaconf import OmegaConf
 from uloc.baselines.go import GOConfig, GroundMap
 from uloc.baselines.online import FixedLag, OnlineGO, fill
 from uloc.baselines.ranging import PlaceModel, RangeModel
-from uloc.data.windows import window_kept
+from uloc.data.windows import anchors_heard, window_kept
 from uloc.errors import ULocError
 from uloc.evaluation.site import Site
 
@@ -134,7 +134,7 @@ class Localizer:
     def step(self, t: float, x_row: np.ndarray, ranges: np.ndarray, power: np.ndarray | None = None):
         self.window.append(np.asarray(x_row, np.float32))
         self.times.append(float(t))
-        self.heard.append(int((np.asarray(ranges) > 0).any(axis=0).sum()))  # distinct anchors, any tag
+        self.heard.append(int(anchors_heard(np.asarray(ranges)[None])[0]))  # distinct anchors, any tag
         asked = []
 
         def learned():  # GO asks for it where it uses it (go.online_learner)
